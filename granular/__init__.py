@@ -1,0 +1,70 @@
+"""granular: variable-cell, stress-controlled jamming of soft frictionless grains.
+
+Quick use::
+
+    import granular
+    spec = granular.RunSpec.from_file("examples/spheres_1600.json")
+    result = granular.run(spec, out="run.h5")
+    print(result.summary["density"])
+
+Importing this package is cheap and changes no global state: numba, h5py,
+scipy and the plugins load only when something uses them.
+"""
+from __future__ import annotations
+
+from importlib import import_module
+
+__version__ = "0.1.0"
+
+_LAZY = {
+    "RunSpec": ("granular.spec", "RunSpec"),
+    "SpecError": ("granular.spec", "SpecError"),
+    "Simulation": ("granular.simulation", "Simulation"),
+    "RunResult": ("granular.simulation", "RunResult"),
+    "State": ("granular.state", "State"),
+    "overlap": ("granular.overlap", "overlap"),
+    "registry": ("granular.registry", None),
+    "shapes": ("granular.shapes", None),
+}
+
+
+def run(spec, out=None, progress: bool = False, resume: bool = False):
+    """Build the run a spec describes and carry it out.
+
+    Parameters
+    ----------
+    spec : RunSpec, dict or path
+        The run spec (a path to a JSON file, a dict, or a validated model).
+    out : path, optional
+        HDF5 file to write (atomically, with checkpoints).
+    progress : bool
+        Show a progress line on stderr.
+    resume : bool
+        Continue the unfinished run stored in ``out``.
+
+    Returns
+    -------
+    RunResult
+        ``.state`` (final packing), ``.history`` (convergence history),
+        ``.summary`` (final figures), ``.stages``.
+    """
+    from pathlib import Path
+
+    from .simulation import Simulation
+    from .spec import RunSpec
+
+    if isinstance(spec, (str, Path)):
+        spec = RunSpec.from_file(spec)
+    return Simulation(spec).run(out=out, progress=progress, resume=resume)
+
+
+def __getattr__(name):
+    if name in _LAZY:
+        mod, attr = _LAZY[name]
+        m = import_module(mod)
+        return m if attr is None else getattr(m, attr)
+    raise AttributeError(f"module 'granular' has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(list(globals()) + list(_LAZY))

@@ -1,0 +1,172 @@
+"""The built-in cell strategies.
+
+=============  ==================================  =================
+kind           free variables                      paper
+=============  ==================================  =================
+variable       the six entries of ``g``            Sec. II
+masked         a chosen subset of the six          —
+fixed-shape    one scale ``c``: ``g = c·g_ref``    Sec. III A 2
+fixed          none (isochoric)                    —
+=============  ==================================  =================
+
+For a cubic reference cell, ``fixed-shape`` is the paper's constrained
+minimization ``δg11 = δg22 = δg33``, ``δg_ij = 0`` (i ≠ j).
+"""
+from __future__ import annotations
+
+import numpy as np
+from pydantic import Field, field_validator
+
+from .._plugin import Parameters
+from .base import METRIC_INDEX, Cell
+
+_NAMES = ("xx", "yy", "zz", "yz", "xz", "xy")
+
+
+def _entry_weight(a: int, b: int) -> float:
+    return 1.0 if a == b else 2.0
+
+
+class MaskParams(Parameters):
+    free: list[str] = Field(default_factory=lambda: list(_NAMES),
+                            description="Free metric entries, a subset of xx, yy, zz, yz, xz, xy.")
+
+    @field_validator("free")
+    @classmethod
+    def _check(cls, v):
+        bad = [x for x in v if x not in _NAMES]
+        if bad:
+            raise ValueError(f"unknown metric entries {bad}; choose from {list(_NAMES)}")
+        if len(set(v)) != len(v):
+            raise ValueError("metric entries listed twice")
+        return [x for x in _NAMES if x in v]
+
+
+class MaskedCell(Cell):
+    """A subset of the six metric entries is free; the others keep their reference values."""
+
+    Params = MaskParams
+
+    def bind(self, g_ref):
+        super().bind(g_ref)
+        self._index = [METRIC_INDEX[_NAMES.index(n)] for n in self.params.free]
+
+    @property
+    def n_variables(self) -> int:
+        return len(self.params.free)
+
+    def variables(self, g):
+        return np.array([g[a, b] for a, b in self._index])
+
+    def metric(self, xc):
+        g = self.g_ref.copy()
+        for v, (a, b) in zip(xc, self._index):
+            g[a, b] = g[b, a] = v
+        return g
+
+    def gradient(self, D):
+        return np.array([_entry_weight(a, b) * D[a, b] for a, b in self._index])
+
+    def direction(self, dxc):
+        dg = np.zeros((3, 3))
+        for v, (a, b) in zip(dxc, self._index):
+            dg[a, b] = dg[b, a] = v
+        return dg
+
+    def residuals(self, D, g, pressure):
+        V = np.sqrt(np.linalg.det(g))
+        ginv = np.linalg.inv(g)
+        out = []
+        for a, b in self._index:
+            scale = 0.5 * pressure * V * np.sqrt(ginv[a, a] * ginv[b, b])
+            out.append(abs(D[a, b]) / scale)
+        return np.array(out)
+
+    def curvature(self, g, bulk_stiffness):
+        return np.array([_entry_weight(a, b) ** 2 * bulk_stiffness / (4.0 * g[a, a] * g[b, b])
+                         for a, b in self._index])
+
+
+class VariableParams(Parameters):
+    pass
+
+
+class VariableCell(MaskedCell):
+    """All six metric entries free: the paper's variable cell (``h = g^(1/2)``)."""
+
+    Params = VariableParams
+
+    def bind(self, g_ref):
+        Cell.bind(self, g_ref)
+        self._index = list(METRIC_INDEX)
+
+    @property
+    def n_variables(self) -> int:
+        return 6
+
+
+class FixedShapeParams(Parameters):
+    pass
+
+
+class FixedShapeCell(Cell):
+    """Volume only: ``g = c·g_ref`` with one free scale ``c`` (shape kept)."""
+
+    Params = FixedShapeParams
+
+    @property
+    def n_variables(self) -> int:
+        return 1
+
+    def variables(self, g):
+        return np.array([np.trace(g) / np.trace(self.g_ref)])
+
+    def metric(self, xc):
+        return xc[0] * self.g_ref
+
+    def gradient(self, D):
+        return np.array([np.sum(D * self.g_ref)])
+
+    def direction(self, dxc):
+        return dxc[0] * self.g_ref
+
+    def residuals(self, D, g, pressure):
+        V = np.sqrt(np.linalg.det(g))
+        c = np.trace(g) / np.trace(self.g_ref)
+        return np.array([abs(np.sum(D * self.g_ref)) / (1.5 * pressure * V / c)])
+
+    def curvature(self, g, bulk_stiffness):
+        c = np.trace(g) / np.trace(self.g_ref)
+        return np.array([9.0 * bulk_stiffness / (4.0 * c * c)])
+
+
+class FixedParams(Parameters):
+    pass
+
+
+class FixedCell(Cell):
+    """No cell variables: isochoric minimization of ``U`` in the reference cell."""
+
+    Params = FixedParams
+
+    @property
+    def n_variables(self) -> int:
+        return 0
+
+    def variables(self, g):
+        return np.zeros(0)
+
+    def metric(self, xc):
+        return self.g_ref.copy()
+
+    def gradient(self, D):
+        return np.zeros(0)
+
+    def direction(self, dxc):
+        return np.zeros((3, 3))
+
+    def residuals(self, D, g, pressure):
+        return np.zeros(0)
+
+    def curvature(self, g, bulk_stiffness):
+        return np.zeros(0)

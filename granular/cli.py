@@ -1,0 +1,148 @@
+"""Command line: ``granular validate | run | plugins | schema``.
+
+Exit codes: 0 success; 1 the run finished without converging; 2 bad input
+(spec, file, arguments) - reported in one line per problem, no traceback.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # argparse exits with 2 too; keep its message short
+        self.print_usage(sys.stderr)
+        print(f"granular: error: {message}", file=sys.stderr)
+        raise SystemExit(2)
+
+
+def _json_default(o):
+    import numpy as np
+
+    if isinstance(o, (np.floating, np.integer, np.bool_)):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    raise TypeError(type(o))
+
+
+def _clean(v):
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    return v
+
+
+def cmd_validate(args) -> int:
+    from .spec import RunSpec
+
+    spec = RunSpec.from_file(args.spec)
+    print(f"{args.spec}: valid run spec ({spec.n_grains} grains, "
+          f"{', '.join(sorted({g.shape['kind'] for g in spec.grains}))}; potential "
+          f"{spec.potential['kind']}, cell {spec.cell['kind']}, protocol {spec.protocol['kind']}, "
+          f"optimizer {spec.optimizer['kind']})")
+    if args.print:
+        print(spec.to_json())
+    return 0
+
+
+def cmd_run(args) -> int:
+    from .io.hdf5 import check_writable, read_run
+    from .simulation import Simulation
+    from .spec import RunSpec
+
+    if args.resume:
+        out = args.resume
+        data = read_run(out)
+        spec = RunSpec.from_data(json.loads(data["spec"]), source=f"{out} (stored spec)")
+        if args.spec is not None:
+            given = RunSpec.from_file(args.spec)
+            if given.model_dump() != spec.model_dump():
+                raise ValueError(f"{args.spec}: differs from the spec stored in {out}; "
+                                 "resume with the file alone")
+    else:
+        if args.spec is None:
+            raise ValueError("run: give a SPEC file (or --resume RUN.h5)")
+        spec = RunSpec.from_file(args.spec)
+        out = args.out
+        if out is not None:
+            check_writable(out)
+    sim = Simulation(spec)
+    result = sim.run(out=out, progress=not args.quiet, resume=bool(args.resume))
+    s = result.summary
+    if args.json:
+        print(json.dumps({k: _clean(v) for k, v in s.items()}, default=_json_default))
+    elif not args.quiet:
+        print(f"{'converged' if s['converged'] else 'NOT converged'}: N={s['n_grains']} "
+              f"φ={s['density']:.6f} p_int/p_ext={s['pressure_ratio']:.9f} "
+              f"τ_max/p={s['max_shear_ratio']:.2e} iterations={s['iterations']} "
+              f"evaluations={s['evaluations']} wall={s['wall_time_s']:.1f}s"
+              + (f" → {out}" if out else ""))
+    return 0 if s["converged"] else 1
+
+
+def cmd_plugins(args) -> int:
+    from .registry import all_plugins
+
+    groups = all_plugins()
+    if args.json:
+        print(json.dumps({role: [vars(i) for i in infos] for role, infos in groups.items()}, indent=2))
+        return 0
+    for role, infos in groups.items():
+        print(f"{role}:")
+        for i in infos:
+            print(f"  {i.name:<24} {i.value:<55} [{i.distribution} {i.version}]")
+    return 0
+
+
+def cmd_schema(args) -> int:
+    from .spec import run_spec_schema
+
+    print(json.dumps(run_spec_schema(), indent=2))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="granular", description="Stress-controlled jamming of soft frictionless grains.")
+    from . import __version__
+
+    p.add_argument("--version", action="version", version=f"granular {__version__}")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    v = sub.add_parser("validate", help="check a run spec")
+    v.add_argument("spec")
+    v.add_argument("--print", action="store_true", help="print the spec with every default filled in")
+    v.set_defaults(func=cmd_validate)
+    r = sub.add_parser("run", help="run a spec")
+    r.add_argument("spec", nargs="?")
+    r.add_argument("--out", help="HDF5 run file to write")
+    r.add_argument("--resume", metavar="RUN.h5", help="continue the unfinished run in this file")
+    r.add_argument("--quiet", action="store_true", help="no progress display")
+    r.add_argument("--json", action="store_true", help="print the summary as one JSON line (last line)")
+    r.set_defaults(func=cmd_run)
+    pl = sub.add_parser("plugins", help="list registered plugins by group")
+    pl.add_argument("--json", action="store_true")
+    pl.set_defaults(func=cmd_plugins)
+    sc = sub.add_parser("schema", help="print the JSON Schema of a run spec")
+    sc.set_defaults(func=cmd_schema)
+    return p
+
+
+def main(argv=None) -> int:
+    from .io.hdf5 import RunFileError
+    from .registry import RegistryError
+    from .spec import SpecError
+
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (SpecError, RunFileError, RegistryError, ValueError, OSError) as exc:
+        print(f"granular: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("granular: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

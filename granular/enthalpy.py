@@ -1,0 +1,313 @@
+"""The generalized enthalpy ``H = U + p·sqrt(det g) + tr(T g)`` as a flat problem.
+
+:class:`EnthalpyProblem` joins a state, a potential, a broad phase, a cell
+strategy and an external stress into the :class:`~granular.optimizers.base.Problem`
+an optimizer minimizes.  The flat vector is::
+
+    [ s (3N lattice coordinates) | ω (3·N_rot rotation vectors) | x_c (cell variables) ]
+
+Rotation variables exist only for grains whose shape has an orientation
+(``q = exp(ω) ⊗ q_ref``, re-based when ``|ω|`` grows), and cell variables only
+for what the cell strategy frees.  Gradients are exact (physics notes):
+
+* lattice coordinates: ``∂H/∂s_i = -hᵀ F_i``;
+* rotations: ``∂H/∂ω_i = J_l(ω_i)ᵀ (-τ_i)``;
+* metric: ``D = X + ½ p V g⁻¹ + T`` where ``h X + X h = sym(-h⁻¹ Wᵀ)`` (``W`` the
+  virial), mapped to the strategy's variables by :meth:`Cell.gradient`.
+
+The deviatoric term uses the reference-cell form ``T = ½ V0 h0⁻¹ τ h0⁻ᵀ``
+(Souza & Martins 1997), ``h0`` the cell when the problem was built: at a
+minimum ``σ_int = p I + (V0/V) h h0⁻¹ τ h0⁻¹ h``, which is ``p I + τ`` at ``h = h0``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .broadphase.base import VerletList
+from .optimizers.base import Check
+from .state import State, symmetric_sqrt
+
+
+@dataclass
+class StepLimits:
+    """Bounds on one optimizer step (the dilute start must not jump into deep overlap).
+
+    Attributes
+    ----------
+    displacement : float
+        Largest grain displacement per step, as a fraction of the smallest
+        interaction radius.
+    rotation : float
+        Largest rotation per step (radians).
+    strain : float
+        Largest principal strain of the cell per step.
+    """
+
+    displacement: float = 0.1
+    rotation: float = 0.1
+    strain: float = 0.05
+
+
+@dataclass
+class Tolerances:
+    """Convergence tolerances (dimensionless, relative).
+
+    ``force``: largest net grain force over the mean contact force (and largest
+    torque over mean contact force × mean interaction radius); ``stress``:
+    largest cell residual (``|σ_net,ij|/p`` for a variable cell,
+    ``|p_int/p - 1|`` for a fixed-shape one)."""
+
+    force: float = 1e-8
+    stress: float = 1e-8
+
+
+def metric_derivative_internal(h: np.ndarray, virial: np.ndarray) -> np.ndarray:
+    """``∂U/∂g`` (symmetric, ``δU = tr(X δg)``) at fixed lattice coordinates and orientations.
+
+    Solves the Sylvester equation ``h X + X h = sym(-h⁻¹ Wᵀ)`` in the eigenbasis
+    of the symmetric ``h``.  Exact also when ``W`` is not symmetric.
+    """
+    lam, Q = np.linalg.eigh(h)
+    M = -np.linalg.solve(h, virial.T)
+    G = 0.5 * (M + M.T)
+    Gp = Q.T @ G @ Q
+    Xp = Gp / (lam[:, None] + lam[None, :])
+    return Q @ Xp @ Q.T
+
+
+class EnthalpyProblem:
+    """Generalized enthalpy of a packing as a flat, differentiable problem.
+
+    Parameters
+    ----------
+    state : State
+        Starting configuration (its cell is made symmetric first).
+    potential : Potential
+    broad_phase : BroadPhase
+    cell : Cell
+        Cell strategy; bound here to the starting metric.
+    pressure : float
+        External pressure ``p`` (energy/length³), > 0.
+    deviatoric : ndarray (3, 3), optional
+        External deviatoric stress ``τ`` (traceless symmetric), reference-cell form.
+    limits : StepLimits
+    tolerances : Tolerances
+    """
+
+    def __init__(self, state: State, potential, broad_phase, cell, pressure: float,
+                 deviatoric=None, limits: StepLimits | None = None,
+                 tolerances: Tolerances | None = None):
+        state = state.symmetrized()
+        self.state0 = state
+        self.potential = potential
+        self.cell = cell
+        self.pressure = float(pressure)
+        self.limits = limits or StepLimits()
+        self.tolerances = tolerances or Tolerances()
+        self.n = state.n_grains
+        self.species = state.species
+        self.shapes = state.shapes
+        potential.prepare(state.shapes, state.species)
+        radii = np.array([potential.interaction_radius(s) for s in state.shapes])[state.species]
+        self.radii = radii
+        self.verlet = VerletList(broad_phase, radii)
+        self.oriented_index = np.flatnonzero(state.oriented)
+        self.n_rot = len(self.oriented_index)
+        self.q_ref = None
+        if self.n_rot:
+            q = state.orientations if state.orientations is not None else np.tile([1.0, 0, 0, 0], (self.n, 1))
+            self.q_full = np.array(q, dtype=float)
+            self.q_ref = self.q_full[self.oriented_index].copy()
+        else:
+            self.q_full = None if state.orientations is None else state.orientations.copy()
+        g0 = state.cell.T @ state.cell
+        cell.bind(g0)
+        self.h0 = state.cell.copy()
+        self.V0 = float(np.sqrt(np.linalg.det(g0)))
+        tau = np.zeros((3, 3)) if deviatoric is None else np.asarray(deviatoric, dtype=float)
+        h0inv = np.linalg.inv(self.h0)
+        self.T = 0.5 * self.V0 * h0inv @ tau @ h0inv.T
+        self.deviatoric = tau
+        self.size = 3 * self.n + 3 * self.n_rot + cell.n_variables
+        self._slices()
+        self.x0 = np.concatenate([state.fractional.ravel(), np.zeros(3 * self.n_rot),
+                                  cell.variables(g0)])
+        self.evaluations = 0
+        self._last = None
+        self._stiffness = potential.stiffness_scale()
+        self._mean_radius = float(np.mean(radii))
+        self._min_radius = float(np.min(radii))
+
+    def _slices(self):
+        n3, r3 = 3 * self.n, 3 * self.n_rot
+        self.sl_pos = slice(0, n3)
+        self.sl_rot = slice(n3, n3 + r3)
+        self.sl_cell = slice(n3 + r3, self.size)
+
+    # -- unpacking ---------------------------------------------------------
+    def unpack(self, x: np.ndarray):
+        """``(s (N,3), ω (N_rot,3), g (3,3), h (3,3))`` of a flat vector."""
+        s = x[self.sl_pos].reshape(self.n, 3)
+        omega = x[self.sl_rot].reshape(self.n_rot, 3)
+        g = self.cell.metric(x[self.sl_cell])
+        return s, omega, g, symmetric_sqrt(g)
+
+    def orientations(self, omega: np.ndarray) -> np.ndarray | None:
+        if not self.n_rot:
+            return self.q_full
+        from .kernels.rotation import compose_rotvec
+
+        q = self.q_full.copy()
+        q[self.oriented_index] = compose_rotvec(np.ascontiguousarray(omega), self.q_ref)
+        return q
+
+    def state(self, x: np.ndarray) -> State:
+        """The packing at ``x``."""
+        s, omega, g, h = self.unpack(x)
+        return State(h, s.copy(), self.orientations(omega), self.species.copy(), list(self.shapes))
+
+    # -- the Problem protocol ---------------------------------------------
+    def _evaluate(self, x: np.ndarray):
+        if self._last is not None and self._last["x"] is not None and np.array_equal(self._last["x"], x):
+            return self._last
+        s, omega, g, h = self.unpack(x)
+        s = np.ascontiguousarray(s)
+        q = self.orientations(omega)
+        pairs = self.verlet.update(s, h)
+        r = s @ h.T
+        ev = self.potential.evaluate(r, q, h, pairs.i, pairs.j, pairs.shift)
+        V = float(np.sqrt(np.linalg.det(g)))
+        ginv = np.linalg.inv(g)
+        H = ev.energy + self.pressure * V + float(np.sum(self.T * g))
+        grad = np.empty(self.size)
+        grad[self.sl_pos] = (-(ev.forces @ h)).ravel()
+        if self.n_rot:
+            from .kernels.rotation import rotvec_gradient
+
+            grad[self.sl_rot] = rotvec_gradient(np.ascontiguousarray(omega),
+                                                np.ascontiguousarray(-ev.torques[self.oriented_index])).ravel()
+        D = metric_derivative_internal(h, ev.virial) + 0.5 * self.pressure * V * ginv + self.T
+        grad[self.sl_cell] = self.cell.gradient(D)
+        self.evaluations += 1
+        self._last = dict(x=x.copy(), value=H, gradient=grad, ev=ev, D=D, g=g, h=h, V=V)
+        return self._last
+
+    def value_and_gradient(self, x: np.ndarray):
+        e = self._evaluate(x)
+        return e["value"], e["gradient"].copy()
+
+    def preconditioner(self, x: np.ndarray) -> np.ndarray:
+        """Diagonal inverse-curvature estimate: ``1/(k g_aa)`` for lattice coordinates,
+        ``1/(k R²)`` for rotations, ``1/(V C)``-type terms for the cell (see
+        :meth:`Cell.curvature`), with ``k`` the potential's contact stiffness."""
+        s, omega, g, h = self.unpack(x)
+        k = self._stiffness
+        P = np.empty(self.size)
+        P[self.sl_pos] = np.tile(1.0 / (k * np.diag(g)), self.n)
+        if self.n_rot:
+            R = self.radii[self.oriented_index]
+            P[self.sl_rot] = np.repeat(1.0 / (k * R * R), 3)
+        if self.cell.n_variables:
+            # V·C ≈ N k d² (contact stiffness × contact density × d², up to O(1)).
+            bulk = self.n * k * (2.0 * self._mean_radius) ** 2
+            P[self.sl_cell] = 1.0 / self.cell.curvature(g, bulk)
+        return P
+
+    def max_step(self, x: np.ndarray, direction: np.ndarray) -> float:
+        s, omega, g, h = self.unpack(x)
+        alpha = np.inf
+        ds = direction[self.sl_pos].reshape(self.n, 3)
+        if self.n:
+            disp = ds @ h.T
+            dmax = float(np.sqrt(np.max(np.einsum("ij,ij->i", disp, disp))))
+            if dmax > 0:
+                alpha = min(alpha, self.limits.displacement * self._min_radius / dmax)
+        if self.n_rot:
+            dw = direction[self.sl_rot].reshape(self.n_rot, 3)
+            wmax = float(np.sqrt(np.max(np.einsum("ij,ij->i", dw, dw))))
+            if wmax > 0:
+                alpha = min(alpha, self.limits.rotation / wmax)
+        if self.cell.n_variables:
+            dg = self.cell.direction(direction[self.sl_cell])
+            hinv = np.linalg.inv(h)
+            e = 0.5 * hinv @ dg @ hinv
+            emax = float(np.max(np.abs(np.linalg.eigvalsh(0.5 * (e + e.T)))))
+            if emax > 0:
+                alpha = min(alpha, self.limits.strain / emax)
+        return alpha
+
+    def rebase(self, x: np.ndarray):
+        """Fold large rotation vectors into the reference orientations."""
+        if not self.n_rot:
+            return None
+        omega = x[self.sl_rot].reshape(self.n_rot, 3)
+        if np.max(np.abs(omega)) < 1.0:
+            return None
+        q = self.orientations(omega)
+        self.q_full = q
+        self.q_ref = q[self.oriented_index].copy()
+        x = x.copy()
+        x[self.sl_rot] = 0.0
+        self._last = None
+        return x
+
+    def snapshot(self) -> dict:
+        """Internal references a checkpoint needs to continue bit-for-bit."""
+        snap = {"g_ref": self.cell.g_ref.copy(), "h0": self.h0.copy(), "T": self.T.copy(),
+                "V0": self.V0, "evaluations": self.evaluations, "verlet": self.verlet.snapshot()}
+        if self.n_rot:
+            snap["q_ref"] = self.q_ref.copy()
+            snap["q_full"] = self.q_full.copy()
+        return snap
+
+    def restore(self, snap: dict) -> None:
+        """Undo :meth:`snapshot` (the problem must be built for the same grains)."""
+        self.cell.bind(np.asarray(snap["g_ref"], dtype=float))
+        self.h0 = np.asarray(snap["h0"], dtype=float)
+        self.T = np.asarray(snap["T"], dtype=float)
+        self.V0 = float(snap["V0"])
+        self.evaluations = int(snap["evaluations"])
+        if self.n_rot:
+            self.q_ref = np.asarray(snap["q_ref"], dtype=float)
+            self.q_full = np.asarray(snap["q_full"], dtype=float)
+        self.verlet.restore(snap["verlet"])
+        self._last = None
+
+    def residuals(self, x: np.ndarray) -> dict:
+        """Dimensionless residuals and state figures at ``x``."""
+        e = self._evaluate(x)
+        ev, V, h = e["ev"], e["V"], e["h"]
+        sigma = ev.virial / V
+        p_int = float(np.trace(sigma) / 3.0)
+        sym = 0.5 * (sigma + sigma.T)
+        lam = np.linalg.eigvalsh(sym)
+        fc = ev.contact_force_sum / ev.n_contacts if ev.n_contacts else 0.0
+        fnorm = np.sqrt(np.einsum("ij,ij->i", ev.forces, ev.forces))
+        fmax = float(fnorm.max()) if self.n else 0.0
+        force_res = fmax / fc if fc > 0 else (0.0 if fmax == 0 else np.inf)
+        torque_res = 0.0
+        if self.n_rot and ev.torques is not None:
+            t = ev.torques[self.oriented_index]
+            tmax = float(np.sqrt(np.max(np.einsum("ij,ij->i", t, t))))
+            torque_res = tmax / (fc * self._mean_radius) if fc > 0 else (0.0 if tmax == 0 else np.inf)
+        cres = self.cell.residuals(e["D"], e["g"], self.pressure)
+        stress_res = float(cres.max()) if len(cres) else 0.0
+        if ev.n_contacts == 0:
+            force_res = np.inf if self.cell.n_variables else force_res
+        density = self.state0.grain_volume / V
+        return dict(
+            force=float(force_res), torque=float(torque_res), stress=stress_res,
+            enthalpy=float(e["value"]), energy=float(ev.energy), density=float(density),
+            volume=V, p_int=p_int, pressure_ratio=p_int / self.pressure,
+            max_shear_ratio=float(0.5 * (lam[-1] - lam[0]) / self.pressure),
+            n_contacts=int(ev.n_contacts), mean_contact_force=float(fc),
+            asymmetry=float(np.max(np.abs(sigma - sigma.T)) / self.pressure),
+        )
+
+    def check(self, x: np.ndarray) -> Check:
+        res = self.residuals(x)
+        tol = self.tolerances
+        ok = (res["force"] <= tol.force and res["torque"] <= tol.force and res["stress"] <= tol.stress)
+        return Check(bool(ok), res)

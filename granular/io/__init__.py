@@ -1,0 +1,1 @@
+"""Reading and writing granular's HDF5 run files."""

@@ -1,0 +1,203 @@
+"""The HDF5 run file (h5py), written atomically.
+
+Schema (version 1)
+------------------
+``/state/cell``            (3, 3) float64, columns are lattice vectors ``h``
+``/state/positions``       (N, 3) float64, Cartesian centroids ``h s`` (``s`` wrapped into [0, 1))
+``/state/fractional``      (N, 3) float64, the lattice coordinates ``s`` themselves
+``/state/orientations``    (N, 4) float64, quaternions ``(w, x, y, z)`` body → lab (only when grains have orientations)
+``/state/species``         (N,) int64, species index ``k``
+``/species/<k>``           attributes ``kind``, ``spec`` (JSON) and the shape's size (``diameter``);
+                           datasets ``vertices`` (V, 3) body frame and ``faces``/``face_offsets`` for polyhedra
+``/history/<column>``      1-D arrays, one entry per recorded iteration (see ``HISTORY_COLUMNS``)
+``/stages/<k>``            attributes: that stage's summary
+``/checkpoint``            present while a run is unfinished: what ``--resume`` needs
+root attributes            ``format`` = "granular-run", ``format_version`` = 1, ``spec`` (JSON),
+                           ``complete`` (bool), ``provenance`` (JSON), and the summary figures
+                           (``n_grains``, ``density``, ``pressure_ext``, ``pressure_ratio``, ...)
+
+Every write goes to a temporary file in the same folder, is flushed to disk
+and then renamed over the target, so a reader (or a run killed at any
+moment) sees either the previous complete file or the new one.
+"""
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+FORMAT = "granular-run"
+FORMAT_VERSION = 1
+
+
+class RunFileError(ValueError):
+    """A file is not a readable granular run file; the message names it."""
+
+
+def _attr(v):
+    if isinstance(v, (dict, list, tuple)):
+        return json.dumps(v)
+    if v is None:
+        return "null"
+    if isinstance(v, (np.floating, np.integer, np.bool_)):
+        return v.item()
+    return v
+
+
+def check_writable(path: str | Path) -> Path:
+    """Fail early (before any computing) if ``path`` cannot be written."""
+    path = Path(path)
+    folder = path.parent if str(path.parent) else Path(".")
+    if not folder.is_dir():
+        raise RunFileError(f"{path}: folder {folder} does not exist")
+    if path.exists() and path.is_dir():
+        raise RunFileError(f"{path}: is a folder")
+    probe = folder / f".{path.name}.probe-{os.getpid()}"
+    try:
+        with open(probe, "wb") as fh:
+            fh.write(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise RunFileError(f"{path}: cannot write to {folder}: {exc.strerror}") from None
+    return path
+
+
+def write_run(path: str | Path, *, spec_json: str, state, history: dict, summary: dict,
+              provenance: dict, stages: list, complete: bool, checkpoint: dict | None = None) -> None:
+    """Write a run file atomically (temporary file + fsync + rename)."""
+    import h5py
+
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        with h5py.File(tmp, "w") as f:
+            f.attrs["format"] = FORMAT
+            f.attrs["format_version"] = FORMAT_VERSION
+            f.attrs["spec"] = spec_json
+            f.attrs["complete"] = bool(complete)
+            f.attrs["provenance"] = json.dumps(provenance)
+            for k, v in summary.items():
+                f.attrs[k] = _attr(v)
+            _write_state(f.create_group("state"), state)
+            sp = f.create_group("species")
+            for k, shape in enumerate(state.shapes):
+                g = sp.create_group(str(k))
+                for key, val in shape.species_record().items():
+                    if isinstance(val, np.ndarray):
+                        g.create_dataset(key, data=val)
+                    else:
+                        g.attrs[key] = _attr(val)
+            hg = f.create_group("history")
+            for col, arr in history.items():
+                hg.create_dataset(col, data=np.asarray(arr))
+            sg = f.create_group("stages")
+            for k, st in enumerate(stages):
+                g = sg.create_group(str(k))
+                for key, val in st.items():
+                    g.attrs[key] = _attr(val)
+            if checkpoint is not None:
+                cg = f.create_group("checkpoint")
+                _write_tree(cg, checkpoint)
+            f.flush()
+        with open(tmp, "rb") as fh:
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+        try:
+            dfd = os.open(path.parent if str(path.parent) else ".", os.O_RDONLY)
+            os.fsync(dfd)
+            os.close(dfd)
+        except OSError:
+            pass
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def _write_state(g, state):
+    w = state.wrapped()
+    g.create_dataset("cell", data=w.cell)
+    g.create_dataset("positions", data=w.positions)
+    g.create_dataset("fractional", data=state.fractional)
+    g.create_dataset("species", data=w.species)
+    if w.orientations is not None:
+        g.create_dataset("orientations", data=w.orientations)
+
+
+def _write_tree(g, tree: dict):
+    for k, v in tree.items():
+        if isinstance(v, dict):
+            _write_tree(g.create_group(k), v)
+        elif isinstance(v, np.ndarray):
+            g.create_dataset(k, data=v)
+        else:
+            g.attrs[k] = _attr(v)
+
+
+def _read_tree(g) -> dict:
+    import h5py
+
+    out = {k: _parse(v) for k, v in g.attrs.items()}
+    for k, v in g.items():
+        out[k] = _read_tree(v) if isinstance(v, h5py.Group) else v[()]
+    return out
+
+
+def _parse(v):
+    if isinstance(v, bytes):
+        v = v.decode()
+    if isinstance(v, str) and v[:1] in "[{" or v == "null":
+        try:
+            return json.loads(v)
+        except (json.JSONDecodeError, TypeError):
+            return v
+    if isinstance(v, np.generic):
+        return v.item()
+    return v
+
+
+def open_run(path: str | Path):
+    """Open a run file for reading, with clear errors for missing, truncated or foreign files."""
+    import h5py
+
+    path = Path(path)
+    if not path.exists():
+        raise RunFileError(f"{path}: no such file")
+    try:
+        f = h5py.File(path, "r")
+    except OSError as exc:
+        raise RunFileError(f"{path}: not a readable HDF5 file (truncated or foreign?): {exc}") from None
+    if f.attrs.get("format") != FORMAT:
+        f.close()
+        raise RunFileError(f"{path}: not a granular run file (no format='{FORMAT}' attribute)")
+    for req in ("state/cell", "state/fractional", "state/species"):
+        if req not in f:
+            f.close()
+            raise RunFileError(f"{path}: granular run file lacks /{req}")
+    return f
+
+
+def read_run(path: str | Path) -> dict:
+    """Everything in a run file as plain Python/NumPy values."""
+    with open_run(path) as f:
+        return _read_tree(f)
+
+
+def read_state(path: str | Path, shapes: list | None = None):
+    """The state stored in a run file (shapes rebuilt from ``/species`` unless given)."""
+    from .. import registry
+    from ..state import State
+
+    with open_run(path) as f:
+        st = f["state"]
+        cell = st["cell"][()]
+        frac = st["fractional"][()]
+        q = st["orientations"][()] if "orientations" in st else None
+        species = st["species"][()]
+        if shapes is None:
+            shapes = []
+            for k in sorted(f["species"], key=int):
+                spec = _parse(f["species"][k].attrs["spec"])
+                shapes.append(registry.create("shapes", spec))
+    return State(cell, frac, q, species, shapes)

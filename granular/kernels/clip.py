@@ -1,0 +1,713 @@
+"""Intersection volume of two convex polyhedra and its exact gradient (numba, float64).
+
+The clipper follows r3d (Powell & Abel, J. Comput. Phys. 297, 340 (2015)): a
+polyhedron is a vertex graph in which every vertex has exactly three
+neighbours, ordered so that a face is traced by the rule "arriving at ``v``
+from ``nbr[v, k]``, leave along ``nbr[v, (k + 1) % 3]``".  Vertices of higher
+degree are split into coincident degree-3 vertices joined by zero-length
+edges.  Clipping by a plane computes one signed distance per vertex
+(``s = n·x − d``, outside when ``s > 0``, no epsilon), interpolates each new
+vertex from the inside end of a cut edge toward the outside end, links the new
+vertices around the cap face and compacts the graph.  Because every decision
+is a single sign test on a single number, the graph stays a closed, 3-regular
+surface in every degenerate case (coplanar faces, edge on face, vertex on
+vertex, coincident grains): no polygon is lost or doubled.
+
+Each directed edge ``v → nbr[v, k]`` carries the label ``flab[v, k]`` of the
+face it bounds: ``0 … F_A − 1`` for faces of polyhedron A, ``−1 − k`` for the
+clipping plane ``k`` of polyhedron B.  One traversal of the clipped graph then
+gives, face by face, the area vector ``a_f = n_f area_f`` and first moment
+``∫_f x dA``, hence
+
+* ``V = (1/3) Σ_f ∫_f x·n dA``;
+* ``∂V/∂t_B = Σ_{f from B} a_f`` (translation of B), ``∂V/∂t_A = −∂V/∂t_B``;
+* ``∂V/∂ω_B = Σ_{f from B} ∫_f (x − c_B) dA × n_f`` (small lab-frame rotation of
+  B about its centroid), and the same over A's faces about ``c_A`` for A.
+
+Plane data convention: a polyhedron is ``{x : n_f·x ≤ d_f}``, normals outward
+and unit.  All geometry of a pair is expressed in a frame centred on A's
+centroid (A at the origin, B at ``dvec``), which keeps coordinates small.
+
+Packed shape arrays (see :func:`pack_polyhedron`):
+
+``verts`` (V, 3)
+    body-frame vertices (centroid at the origin);
+``normals`` (F, 3), ``offsets`` (F,)
+    body-frame face planes;
+``gvmap`` (G,)
+    for each graph vertex (after splitting), its vertex in ``verts``;
+``gnbr`` (G, 3), ``gflab`` (G, 3)
+    graph neighbours and directed-edge face labels.
+
+Several species are concatenated with offset arrays (:func:`pack_species`).
+
+References
+----------
+D. Powell, T. Abel, "An exact general remeshing scheme applied to physically
+conservative voxelization", J. Comput. Phys. 297, 340 (2015) (r3d).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .._numba import jit
+from .rotation import quat_to_matrix
+
+#: Length of the result vector written by :func:`clip_reduce` / :func:`pair_overlap`:
+#: ``[V, ∂V/∂t_B (3), Σ_A a_f (3), ∂V/∂ω_A (3), ∂V/∂ω_B (3)]``.
+RESULT_SIZE = 13
+
+
+# --------------------------------------------------------------------------------------
+# packing (plain Python, once per species)
+# --------------------------------------------------------------------------------------
+def pack_polyhedron(vertices, faces, normals, offsets):
+    """Pack a convex polyhedron into the arrays the clip kernel reads.
+
+    Parameters
+    ----------
+    vertices : array_like, shape (V, 3)
+        Body-frame vertices, centroid at the origin.
+    faces : sequence of int arrays
+        Vertex indices of each face, counter-clockwise seen from outside.
+    normals : array_like, shape (F, 3)
+        Outward unit normals.
+    offsets : array_like, shape (F,)
+        Plane offsets: the inside is ``n·x ≤ d``.
+
+    Returns
+    -------
+    dict
+        ``verts, normals, offsets, gvmap, gnbr, gflab`` (float64 / int64,
+        contiguous).  Every graph vertex has degree 3: a vertex of degree
+        ``k > 3`` becomes ``k − 2`` coincident graph vertices joined by
+        zero-length edges (as r3d's initialisation does).
+    """
+    verts = np.ascontiguousarray(vertices, dtype=np.float64)
+    normals = np.ascontiguousarray(normals, dtype=np.float64)
+    offsets = np.ascontiguousarray(offsets, dtype=np.float64)
+    nv = verts.shape[0]
+    succ = [dict() for _ in range(nv)]   # succ[v][a] = b: around v, b follows a
+    elab = [dict() for _ in range(nv)]   # elab[v][b] = face holding the directed edge v→b
+    for f, face in enumerate(faces):
+        face = [int(x) for x in face]
+        m = len(face)
+        if m < 3:
+            raise ValueError(f"face {f} has fewer than three vertices")
+        for k in range(m):
+            a, v, b = face[k - 1], face[k], face[(k + 1) % m]
+            if a in succ[v] or b in elab[v]:
+                raise ValueError("faces are not a consistently oriented closed surface")
+            succ[v][a] = b
+            elab[v][b] = f
+    cycles = []
+    for v in range(nv):
+        if len(succ[v]) < 3:
+            raise ValueError(f"vertex {v} has degree {len(succ[v])} < 3")
+        start = min(succ[v])
+        cyc = [start]
+        while True:
+            nxt = succ[v][cyc[-1]]
+            if nxt == start:
+                break
+            cyc.append(nxt)
+            if len(cyc) > len(succ[v]):
+                break
+        if len(cyc) != len(succ[v]) or set(cyc) != set(succ[v].values()):
+            raise ValueError(f"the faces around vertex {v} do not form a single fan")
+        cycles.append(cyc)
+    # graph vertices: copies of each vertex
+    base = np.zeros(nv + 1, dtype=np.int64)
+    for v in range(nv):
+        base[v + 1] = base[v] + max(1, len(cycles[v]) - 2)
+    ng = int(base[nv])
+    holder = [dict() for _ in range(nv)]   # holder[v][u] = graph vertex (copy of v) adjacent to u
+    entries = [None] * ng                  # per graph vertex: list of ("o", u) or ("c", g)
+    labels = np.zeros((ng, 3), dtype=np.int64)
+    gvmap = np.zeros(ng, dtype=np.int64)
+    for v in range(nv):
+        n = cycles[v]
+        d = len(n)
+        L = [elab[v][u] for u in n]
+        c = [int(base[v]) + i for i in range(max(1, d - 2))]
+        for g in c:
+            gvmap[g] = v
+        if d == 3:
+            entries[c[0]] = [("o", n[0]), ("o", n[1]), ("o", n[2])]
+            labels[c[0]] = L
+            for u in n:
+                holder[v][u] = c[0]
+            continue
+        for i, g in enumerate(c):
+            if i == 0:
+                entries[g] = [("o", n[0]), ("o", n[1]), ("c", c[1])]
+                labels[g] = [L[0], L[1], L[2]]
+            elif i == d - 3:
+                entries[g] = [("c", c[i - 1]), ("o", n[d - 2]), ("o", n[d - 1])]
+                labels[g] = [L[0], L[d - 2], L[d - 1]]
+            else:
+                entries[g] = [("c", c[i - 1]), ("o", n[i + 1]), ("c", c[i + 1])]
+                labels[g] = [L[0], L[i + 1], L[i + 2]]
+        holder[v][n[0]] = c[0]
+        holder[v][n[1]] = c[0]
+        for k in range(2, d - 2):
+            holder[v][n[k]] = c[k - 1]
+        holder[v][n[d - 2]] = c[d - 3]
+        holder[v][n[d - 1]] = c[d - 3]
+    gnbr = np.zeros((ng, 3), dtype=np.int64)
+    for g in range(ng):
+        v = gvmap[g]
+        for k, (kind, u) in enumerate(entries[g]):
+            gnbr[g, k] = holder[u][v] if kind == "o" else u
+    return dict(verts=verts, normals=normals, offsets=offsets, gvmap=gvmap,
+                gnbr=np.ascontiguousarray(gnbr), gflab=np.ascontiguousarray(labels))
+
+
+def pack_shape(shape):
+    """:func:`pack_polyhedron` of a shape with ``vertices``, ``faces``, ``face_normals``, ``face_offsets``."""
+    return pack_polyhedron(shape.vertices, shape.faces, shape.face_normals, shape.face_offsets)
+
+
+def pack_species(packed):
+    """Concatenate packed polyhedra (a list of :func:`pack_polyhedron` dicts).
+
+    Returns
+    -------
+    dict
+        ``voff, verts, foff, normals, offsets, goff, gvmap, gnbr, gflab``: species
+        ``s`` owns rows ``voff[s]:voff[s+1]`` of ``verts``, ``foff[s]:foff[s+1]``
+        of ``normals``/``offsets`` and ``goff[s]:goff[s+1]`` of the graph arrays
+        (whose indices are local to the species).
+    """
+    def offs(key):
+        o = np.zeros(len(packed) + 1, dtype=np.int64)
+        for s, p in enumerate(packed):
+            o[s + 1] = o[s] + p[key].shape[0]
+        return o
+
+    return dict(
+        voff=offs("verts"), verts=np.ascontiguousarray(np.concatenate([p["verts"] for p in packed])),
+        foff=offs("normals"), normals=np.ascontiguousarray(np.concatenate([p["normals"] for p in packed])),
+        offsets=np.ascontiguousarray(np.concatenate([p["offsets"] for p in packed])),
+        goff=offs("gvmap"), gvmap=np.ascontiguousarray(np.concatenate([p["gvmap"] for p in packed])),
+        gnbr=np.ascontiguousarray(np.concatenate([p["gnbr"] for p in packed])),
+        gflab=np.ascontiguousarray(np.concatenate([p["gflab"] for p in packed])),
+    )
+
+
+def buffer_capacity(n_graph_vertices: int, n_faces_a: int, n_faces_b: int) -> int:
+    """Work-buffer size (graph vertices) for clipping a polyhedron by another's planes."""
+    return int(4 * (n_graph_vertices + 2 * (n_faces_a + n_faces_b)) + 64)
+
+
+# --------------------------------------------------------------------------------------
+# kernels
+# --------------------------------------------------------------------------------------
+@jit
+def clip_reduce(ax, gvmap, gnbr, gflab, pn, pd, order, nord, cb,
+                pos, nbr, flab, sd, idx, out):
+    """Clip polyhedron A by planes of B and reduce the result in one pass.
+
+    Parameters
+    ----------
+    ax : (V_A, 3) float64
+        A's vertices in the pair frame (A's centroid at the origin).
+    gvmap, gnbr, gflab : (G,), (G, 3), (G, 3) int64
+        A's degree-3 vertex graph (:func:`pack_polyhedron`).
+    pn, pd : (F_B, 3), (F_B,) float64
+        B's planes in the pair frame (inside ``n·x ≤ d``).
+    order : (≥ nord,) int64
+        Indices of the planes to clip by, in order (others are skipped).
+    nord : int
+    cb : (3,) float64
+        B's centroid in the pair frame.
+    pos, nbr, flab, sd, idx : work buffers (cap, 3), (cap, 3), (cap, 3), (cap,), (cap, 3)
+    out : (13,) float64
+        Written: ``[V, ∂V/∂t_B, Σ_A a_f, ∂V/∂ω_A (about the origin), ∂V/∂ω_B (about cb)]``.
+
+    Returns
+    -------
+    int
+        0 on success (including an empty intersection), 1 if the work buffers
+        overflowed (``out`` is then zero).
+    """
+    for q in range(RESULT_SIZE):
+        out[q] = 0.0
+    cap = pos.shape[0]
+    nv = gvmap.shape[0]
+    if nv > cap:
+        return 1
+    for v in range(nv):
+        o = gvmap[v]
+        pos[v, 0] = ax[o, 0]
+        pos[v, 1] = ax[o, 1]
+        pos[v, 2] = ax[o, 2]
+        nbr[v, 0] = gnbr[v, 0]
+        nbr[v, 1] = gnbr[v, 1]
+        nbr[v, 2] = gnbr[v, 2]
+        flab[v, 0] = gflab[v, 0]
+        flab[v, 1] = gflab[v, 1]
+        flab[v, 2] = gflab[v, 2]
+    for kk in range(nord):
+        k = order[kk]
+        nx = pn[k, 0]
+        ny = pn[k, 1]
+        nz = pn[k, 2]
+        d = pd[k]
+        nout = 0
+        for v in range(nv):
+            s = nx * pos[v, 0] + ny * pos[v, 1] + nz * pos[v, 2] - d
+            sd[v] = s
+            if s > 0.0:
+                nout += 1
+        if nout == 0:
+            continue
+        if nout == nv:
+            return 0
+        onv = nv
+        # new vertices on the cut edges, interpolated from the inside end
+        for v in range(onv):
+            sv = sd[v]
+            if sv > 0.0:
+                continue
+            for p in range(3):
+                o = nbr[v, p]
+                so = sd[o]
+                if so > 0.0:
+                    if nv >= cap:
+                        for q in range(RESULT_SIZE):
+                            out[q] = 0.0
+                        return 1
+                    t = sv / (sv - so)
+                    pos[nv, 0] = pos[v, 0] + t * (pos[o, 0] - pos[v, 0])
+                    pos[nv, 1] = pos[v, 1] + t * (pos[o, 1] - pos[v, 1])
+                    pos[nv, 2] = pos[v, 2] + t * (pos[o, 2] - pos[v, 2])
+                    nbr[nv, 0] = v
+                    nbr[nv, 1] = -1
+                    nbr[nv, 2] = -1
+                    flab[nv, 1] = flab[v, p]
+                    flab[nv, 2] = -1 - k
+                    sd[nv] = 0.0
+                    nbr[v, p] = nv
+                    nv += 1
+        # link the new vertices around the cap
+        for vstart in range(onv, nv):
+            vcur = vstart
+            vnext = nbr[vcur, 0]
+            while True:
+                np_ = 0
+                while nbr[vnext, np_] != vcur:
+                    np_ += 1
+                vcur = vnext
+                vnext = nbr[vcur, (np_ + 1) % 3]
+                if vcur >= onv:
+                    break
+            nbr[vstart, 2] = vcur
+            nbr[vcur, 1] = vstart
+            flab[vstart, 0] = flab[vcur, 1]
+        # compact: drop the clipped vertices
+        cnt = 0
+        for v in range(nv):
+            if sd[v] > 0.0:
+                idx[v, 0] = -1
+            else:
+                if cnt != v:
+                    pos[cnt, 0] = pos[v, 0]
+                    pos[cnt, 1] = pos[v, 1]
+                    pos[cnt, 2] = pos[v, 2]
+                    nbr[cnt, 0] = nbr[v, 0]
+                    nbr[cnt, 1] = nbr[v, 1]
+                    nbr[cnt, 2] = nbr[v, 2]
+                    flab[cnt, 0] = flab[v, 0]
+                    flab[cnt, 1] = flab[v, 1]
+                    flab[cnt, 2] = flab[v, 2]
+                idx[v, 0] = cnt
+                cnt += 1
+        nv = cnt
+        for v in range(nv):
+            nbr[v, 0] = idx[nbr[v, 0], 0]
+            nbr[v, 1] = idx[nbr[v, 1], 0]
+            nbr[v, 2] = idx[nbr[v, 2], 0]
+
+    # ---- reduction: walk every face once -------------------------------------------
+    ox = pos[0, 0]
+    oy = pos[0, 1]
+    oz = pos[0, 2]
+    for v in range(nv):
+        idx[v, 0] = 0
+        idx[v, 1] = 0
+        idx[v, 2] = 0
+    vol = 0.0
+    sbx = sby = sbz = 0.0
+    sax = say = saz = 0.0
+    max_ = may = maz = 0.0
+    mbx = mby = mbz = 0.0
+    for v0 in range(nv):
+        for p0 in range(3):
+            if idx[v0, p0] != 0:
+                continue
+            lab = flab[v0, p0]
+            idx[v0, p0] = 1
+            x0 = pos[v0, 0] - ox
+            y0 = pos[v0, 1] - oy
+            z0 = pos[v0, 2] - oz
+            vcur = v0
+            vnext = nbr[v0, p0]
+            ax_ = pos[vnext, 0] - ox - x0
+            ay_ = pos[vnext, 1] - oy - y0
+            az_ = pos[vnext, 2] - oz - z0
+            cx = cy = cz = 0.0
+            mx = my = mz = 0.0
+            while True:
+                np_ = 0
+                while nbr[vnext, np_] != vcur:
+                    np_ += 1
+                vcur = vnext
+                pc = (np_ + 1) % 3
+                idx[vcur, pc] = 1
+                vnext = nbr[vcur, pc]
+                if vnext == v0:
+                    break
+                bx_ = pos[vnext, 0] - ox - x0
+                by_ = pos[vnext, 1] - oy - y0
+                bz_ = pos[vnext, 2] - oz - z0
+                tx = ay_ * bz_ - az_ * by_
+                ty = az_ * bx_ - ax_ * bz_
+                tz = ax_ * by_ - ay_ * bx_
+                cx += tx
+                cy += ty
+                cz += tz
+                ux = ax_ + bx_
+                uy = ay_ + by_
+                uz = az_ + bz_
+                mx += uy * tz - uz * ty
+                my += uz * tx - ux * tz
+                mz += ux * ty - uy * tx
+                ax_ = bx_
+                ay_ = by_
+                az_ = bz_
+            # face sums (about o): area vector c/2; moment x0 × c/2 + m/6; volume x0·c/6
+            vol += x0 * cx + y0 * cy + z0 * cz
+            fx = 0.5 * (y0 * cz - z0 * cy) + mx / 6.0
+            fy = 0.5 * (z0 * cx - x0 * cz) + my / 6.0
+            fz = 0.5 * (x0 * cy - y0 * cx) + mz / 6.0
+            if lab < 0:
+                sbx += 0.5 * cx
+                sby += 0.5 * cy
+                sbz += 0.5 * cz
+                mbx += fx
+                mby += fy
+                mbz += fz
+            else:
+                sax += 0.5 * cx
+                say += 0.5 * cy
+                saz += 0.5 * cz
+                max_ += fx
+                may += fy
+                maz += fz
+    out[0] = vol / 6.0
+    out[1] = sbx
+    out[2] = sby
+    out[3] = sbz
+    out[4] = sax
+    out[5] = say
+    out[6] = saz
+    # moments about A's centroid (origin) and B's centroid: M_c = M_o + (o − c) × S
+    out[7] = max_ + (oy * saz - oz * say)
+    out[8] = may + (oz * sax - ox * saz)
+    out[9] = maz + (ox * say - oy * sax)
+    qx = ox - cb[0]
+    qy = oy - cb[1]
+    qz = oz - cb[2]
+    out[10] = mbx + (qy * sbz - qz * sby)
+    out[11] = mby + (qz * sbx - qx * sbz)
+    out[12] = mbz + (qx * sby - qy * sbx)
+    return 0
+
+
+@jit
+def separating_test(ax, an, ad, bx, bn, bd, dvec, pd, key, order):
+    """Face-normal separating-axis test and plane ordering for clipping A by B.
+
+    Parameters
+    ----------
+    ax : (V_A, 3)
+        A's vertices in the pair frame (A's centroid at the origin).
+    an, ad : (F_A, 3), (F_A,)
+        A's planes in the pair frame.
+    bx : (V_B, 3)
+        B's vertices relative to B's centroid (lab orientation).
+    bn, bd : (F_B, 3), (F_B,)
+        B's planes relative to B's centroid (lab orientation).
+    dvec : (3,)
+        B's centroid in the pair frame.
+    pd, key, order : (F_B,) float64, float64, int64 work arrays
+        ``pd`` receives B's plane offsets in the pair frame; ``order`` the
+        planes that cut A, most separating (largest ``min_A(n·x − d)``) first.
+
+    Returns
+    -------
+    int
+        ``-1`` if a face normal of A or B separates the grains (``V = 0``),
+        else the number of planes of B that cut A (planes with every vertex of
+        A inside are skipped: they cannot clip the part of A that remains).
+    """
+    fb = bn.shape[0]
+    nva = ax.shape[0]
+    nord = 0
+    for k in range(fb):
+        nx = bn[k, 0]
+        ny = bn[k, 1]
+        nz = bn[k, 2]
+        d = bd[k] + nx * dvec[0] + ny * dvec[1] + nz * dvec[2]
+        pd[k] = d
+        mn = np.inf
+        mx = -np.inf
+        for v in range(nva):
+            s = nx * ax[v, 0] + ny * ax[v, 1] + nz * ax[v, 2] - d
+            if s < mn:
+                mn = s
+            if s > mx:
+                mx = s
+        if mn > 0.0:
+            return -1
+        if mx > 0.0:
+            # insertion, largest mn first
+            j = nord
+            while j > 0 and key[j - 1] < mn:
+                key[j] = key[j - 1]
+                order[j] = order[j - 1]
+                j -= 1
+            key[j] = mn
+            order[j] = k
+            nord += 1
+    fa = an.shape[0]
+    nvb = bx.shape[0]
+    for k in range(fa):
+        nx = an[k, 0]
+        ny = an[k, 1]
+        nz = an[k, 2]
+        d = ad[k] - (nx * dvec[0] + ny * dvec[1] + nz * dvec[2])
+        mn = np.inf
+        for v in range(nvb):
+            s = nx * bx[v, 0] + ny * bx[v, 1] + nz * bx[v, 2] - d
+            if s < mn:
+                mn = s
+        if mn > 0.0:
+            return -1
+    return nord
+
+
+@jit
+def pair_overlap(ax, an, ad, gvmap, gnbr, gflab, bx, bn, bd, dvec, out):
+    """Volume and gradients of ``A ∩ B`` for one pair (allocates its own buffers).
+
+    ``ax, an, ad`` and the graph describe A in the pair frame (centroid at the
+    origin, lab orientation); ``bx, bn, bd`` describe B relative to its
+    centroid (lab orientation); ``dvec`` is ``c_B − c_A``.  ``out`` (13,) is
+    written as in :func:`clip_reduce`.  Returns 0, or 1 on buffer overflow.
+    """
+    fb = bn.shape[0]
+    pd = np.empty(fb)
+    key = np.empty(fb)
+    order = np.empty(fb, dtype=np.int64)
+    nord = separating_test(ax, an, ad, bx, bn, bd, dvec, pd, key, order)
+    if nord < 0:
+        for q in range(RESULT_SIZE):
+            out[q] = 0.0
+        return 0
+    cap = 4 * (gvmap.shape[0] + 2 * (an.shape[0] + fb)) + 64
+    pos = np.empty((cap, 3))
+    nbr = np.empty((cap, 3), dtype=np.int64)
+    flab = np.empty((cap, 3), dtype=np.int64)
+    sd = np.empty(cap)
+    idx = np.empty((cap, 3), dtype=np.int64)
+    return clip_reduce(ax, gvmap, gnbr, gflab, bn, pd, order, nord, dvec, pos, nbr, flab, sd, idx, out)
+
+
+@jit
+def rotate_species(voff, verts, foff, normals, species, orientations, rv, rn):
+    """Rotate every grain's vertices and normals to the lab frame (about its centroid).
+
+    ``rv`` (N, Vmax, 3) and ``rn`` (N, Fmax, 3) are written.
+    """
+    n = species.shape[0]
+    for g in range(n):
+        s = species[g]
+        R = quat_to_matrix(orientations[g])
+        v0 = voff[s]
+        for v in range(voff[s + 1] - v0):
+            x = verts[v0 + v, 0]
+            y = verts[v0 + v, 1]
+            z = verts[v0 + v, 2]
+            rv[g, v, 0] = R[0, 0] * x + R[0, 1] * y + R[0, 2] * z
+            rv[g, v, 1] = R[1, 0] * x + R[1, 1] * y + R[1, 2] * z
+            rv[g, v, 2] = R[2, 0] * x + R[2, 1] * y + R[2, 2] * z
+        f0 = foff[s]
+        for f in range(foff[s + 1] - f0):
+            x = normals[f0 + f, 0]
+            y = normals[f0 + f, 1]
+            z = normals[f0 + f, 2]
+            rn[g, f, 0] = R[0, 0] * x + R[0, 1] * y + R[0, 2] * z
+            rn[g, f, 1] = R[1, 0] * x + R[1, 1] * y + R[1, 2] * z
+            rn[g, f, 2] = R[2, 0] * x + R[2, 1] * y + R[2, 2] * z
+
+
+@jit
+def overlap_pair_loop(voff, verts, foff, normals, offsets, goff, gvmap, gnbr, gflab,
+                      sp_volume, sp_radius, species, positions, orientations, cell,
+                      pair_i, pair_j, pair_shift, modulus):
+    """Overlap-volume energy ``Σ 0.25 Y V²/V_p`` and its derivatives over a pair list.
+
+    Parameters
+    ----------
+    voff, verts, foff, normals, offsets, goff, gvmap, gnbr, gflab
+        Species tables (:func:`pack_species`).
+    sp_volume, sp_radius : (S,) float64
+        Volume and circumradius of each species.  For a pair of species
+        ``a, b``, ``V_p = (V_a + V_b)/2``.
+    species : (N,) int64
+    positions : (N, 3) float64
+        Cartesian centroids.
+    orientations : (N, 4) float64
+        Unit quaternions ``(w, x, y, z)``, body → lab.
+    cell : (3, 3) float64
+        Cell matrix ``h`` (columns are lattice vectors).
+    pair_i, pair_j : (M,) int64
+    pair_shift : (M, 3) float64
+        Separation ``d = r_j − r_i + h n``.
+    modulus : float
+        ``Y``.
+
+    Returns
+    -------
+    energy : float
+    forces : (N, 3)
+        ``−∂U/∂r``.
+    torques : (N, 3)
+        ``−∂U/∂θ``, lab-frame rotation vector about each centroid.
+    virial : (3, 3)
+        ``Σ_k F_k ⊗ d_k``, ``F_k`` the force on ``j`` from ``i``.
+    n_contacts : int
+        Pairs with ``V > 0``.
+    force_sum : float
+        ``Σ_k |F_k|``.
+    pair_volume : (M,)
+        ``V`` of each pair.
+    pair_force : (M, 3)
+        ``F_k`` of each pair.
+    n_overflow : int
+        Pairs whose clip overflowed its buffers (0 in every tested case; such a
+        pair contributes nothing).
+    """
+    n = positions.shape[0]
+    m = pair_i.shape[0]
+    ns = sp_volume.shape[0]
+    vmax = 1
+    fmax = 1
+    gmax = 1
+    for s in range(ns):
+        vmax = max(vmax, voff[s + 1] - voff[s])
+        fmax = max(fmax, foff[s + 1] - foff[s])
+        gmax = max(gmax, goff[s + 1] - goff[s])
+    rv = np.empty((n, vmax, 3))
+    rn = np.empty((n, fmax, 3))
+    rotate_species(voff, verts, foff, normals, species, orientations, rv, rn)
+    cap = 4 * (gmax + 4 * fmax) + 64
+    pos = np.empty((cap, 3))
+    nbr = np.empty((cap, 3), dtype=np.int64)
+    flab = np.empty((cap, 3), dtype=np.int64)
+    sd = np.empty(cap)
+    idx = np.empty((cap, 3), dtype=np.int64)
+    pdb = np.empty(fmax)
+    pda = np.empty(fmax)
+    key = np.empty(fmax)
+    order = np.empty(fmax, dtype=np.int64)
+    res = np.zeros(RESULT_SIZE)
+    dvec = np.empty(3)
+
+    forces = np.zeros((n, 3))
+    torques = np.zeros((n, 3))
+    virial = np.zeros((3, 3))
+    pair_volume = np.zeros(m)
+    pair_force = np.zeros((m, 3))
+    energy = 0.0
+    ncont = 0
+    fsum = 0.0
+    nover = 0
+    for k in range(m):
+        i = pair_i[k]
+        j = pair_j[k]
+        si = species[i]
+        sj = species[j]
+        n0 = pair_shift[k, 0]
+        n1 = pair_shift[k, 1]
+        n2 = pair_shift[k, 2]
+        dx = positions[j, 0] - positions[i, 0] + cell[0, 0] * n0 + cell[0, 1] * n1 + cell[0, 2] * n2
+        dy = positions[j, 1] - positions[i, 1] + cell[1, 0] * n0 + cell[1, 1] * n1 + cell[1, 2] * n2
+        dz = positions[j, 2] - positions[i, 2] + cell[2, 0] * n0 + cell[2, 1] * n1 + cell[2, 2] * n2
+        rr = sp_radius[si] + sp_radius[sj]
+        if dx * dx + dy * dy + dz * dz >= rr * rr:
+            continue
+        dvec[0] = dx
+        dvec[1] = dy
+        dvec[2] = dz
+        nva = voff[si + 1] - voff[si]
+        nvb = voff[sj + 1] - voff[sj]
+        fa0 = foff[si]
+        fa = foff[si + 1] - fa0
+        fb0 = foff[sj]
+        fb = foff[sj + 1] - fb0
+        ax = rv[i, :nva]
+        an = rn[i, :fa]
+        bx = rv[j, :nvb]
+        bn = rn[j, :fb]
+        nord = separating_test(ax, an, offsets[fa0:fa0 + fa], bx, bn, offsets[fb0:fb0 + fb], dvec,
+                               pdb, key, order)
+        if nord < 0:
+            continue
+        g0 = goff[si]
+        g1 = goff[si + 1]
+        st = clip_reduce(ax, gvmap[g0:g1], gnbr[g0:g1], gflab[g0:g1], bn, pdb, order, nord, dvec,
+                         pos, nbr, flab, sd, idx, res)
+        if st != 0:
+            nover += 1
+            continue
+        vol = res[0]
+        if not vol > 0.0:
+            continue
+        vp = 0.5 * (sp_volume[si] + sp_volume[sj])
+        energy += 0.25 * modulus * vol * vol / vp
+        c = 0.5 * modulus * vol / vp
+        # force on B (j) = −c ∂V/∂t_B; on A (i) the opposite
+        fx = -c * res[1]
+        fy = -c * res[2]
+        fz = -c * res[3]
+        forces[j, 0] += fx
+        forces[j, 1] += fy
+        forces[j, 2] += fz
+        forces[i, 0] -= fx
+        forces[i, 1] -= fy
+        forces[i, 2] -= fz
+        torques[i, 0] -= c * res[7]
+        torques[i, 1] -= c * res[8]
+        torques[i, 2] -= c * res[9]
+        torques[j, 0] -= c * res[10]
+        torques[j, 1] -= c * res[11]
+        torques[j, 2] -= c * res[12]
+        virial[0, 0] += fx * dx
+        virial[0, 1] += fx * dy
+        virial[0, 2] += fx * dz
+        virial[1, 0] += fy * dx
+        virial[1, 1] += fy * dy
+        virial[1, 2] += fy * dz
+        virial[2, 0] += fz * dx
+        virial[2, 1] += fz * dy
+        virial[2, 2] += fz * dz
+        pair_volume[k] = vol
+        pair_force[k, 0] = fx
+        pair_force[k, 1] = fy
+        pair_force[k, 2] = fz
+        ncont += 1
+        fsum += np.sqrt(fx * fx + fy * fy + fz * fz)
+    return energy, forces, torques, virial, ncont, fsum, pair_volume, pair_force, nover

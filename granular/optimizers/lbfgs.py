@@ -1,0 +1,338 @@
+"""Preconditioned L-BFGS with a line search that survives round-off in the value.
+
+The enthalpy ``H = U + pV`` of a jammed packing is dominated by ``pV``: near
+the minimum, differences of ``H`` between two trial points are lost in
+round-off (a few ulps of ``|H|``) long before the gradient is small.  A line
+search that decides only on values (Armijo backtracking) then stalls.  This
+one decides on the *directional derivative* wherever the values are noise:
+
+* a trial step is accepted on the Wolfe conditions (Armijo sufficient decrease
+  and the weak curvature condition), **or** on the approximate Wolfe
+  conditions of Hager & Zhang (SIAM J. Optim. 16, 170 (2005)) when the value
+  did not rise by more than its noise level;
+* the bracket is updated from the sign of the directional derivative and the
+  next trial is the secant root of the directional derivative (value-based
+  quadratic interpolation only where the derivative cannot bracket);
+* non-finite trial values shrink the step; ``problem.max_step`` caps every
+  trial; a line search that fails resets the memory and retries along the
+  preconditioned steepest descent before the run gives up.
+
+The search direction is the two-loop recursion of Liu & Nocedal (Math.
+Program. 45, 503 (1989)) with the initial inverse Hessian ``H0 = γ·D``, ``D``
+the problem's diagonal preconditioner and ``γ = sᵀy / (yᵀDy)`` from the latest
+stored pair.
+"""
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+from pydantic import Field, model_validator
+
+from .base import Check, IterationInfo, OptimizeResult, Optimizer, OptimizerParams, Problem
+
+_EPS = float(np.finfo(np.float64).eps)
+
+
+class LBFGSParams(OptimizerParams):
+    """Parameters of :class:`LBFGS`."""
+
+    memory: int = Field(10, ge=1, description="Number of (s, y) pairs kept.")
+    precondition: bool = Field(True, description="Use the problem's diagonal preconditioner in H0.")
+    precondition_every: int = Field(
+        1, ge=1, description="Refresh the preconditioner every this many iterations.")
+    c1: float = Field(1e-4, gt=0.0, lt=0.5, description="Sufficient-decrease (Armijo) constant.")
+    c2: float = Field(0.9, gt=0.0, lt=1.0, description="Curvature (Wolfe) constant.")
+    value_noise_ulps: float = Field(
+        100.0, ge=0.0,
+        description="Noise level of the value, in ulps of |f| (sets when the approximate "
+                    "Wolfe conditions apply).")
+    curvature_eps: float = Field(
+        1e-10, ge=0.0, description="Pairs with yᵀs ≤ curvature_eps·|y|·|s| are not stored.")
+    max_linesearch: int = Field(30, ge=2, description="Evaluations allowed per line search.")
+    expand: float = Field(4.0, gt=1.0, description="Step growth factor while bracketing.")
+    max_failures: int = Field(
+        4, ge=1, description="Consecutive line-search failures before giving up.")
+
+    @model_validator(mode="after")
+    def _c1_below_c2(self) -> "LBFGSParams":
+        if not self.c1 < self.c2:
+            raise ValueError(f"need c1 < c2, got c1={self.c1}, c2={self.c2}")
+        return self
+
+
+class _Memory:
+    """Circular store of the latest ``m`` curvature pairs, as ``(m, n)`` arrays."""
+
+    def __init__(self, m: int, n: int) -> None:
+        self.m = m
+        self.S = np.empty((m, n))
+        self.Y = np.empty((m, n))
+        self.rho = np.empty(m)
+        self.count = 0
+        self.head = 0  # slot of the next pair
+
+    def reset(self) -> None:
+        self.count = 0
+        self.head = 0
+
+    def push(self, s: np.ndarray, y: np.ndarray, sy: float) -> None:
+        self.S[self.head] = s
+        self.Y[self.head] = y
+        self.rho[self.head] = 1.0 / sy
+        self.head = (self.head + 1) % self.m
+        self.count = min(self.count + 1, self.m)
+
+    def order(self) -> list[int]:
+        """Slots, oldest first."""
+        return [(self.head - self.count + k) % self.m for k in range(self.count)]
+
+    def latest(self) -> int:
+        return (self.head - 1) % self.m
+
+    def direction(self, g: np.ndarray, D: np.ndarray) -> np.ndarray:
+        """``-H·g`` by the two-loop recursion with ``H0 = γ·D``."""
+        slots = self.order()
+        q = g.copy()
+        a = np.empty(len(slots))
+        for k in range(len(slots) - 1, -1, -1):
+            j = slots[k]
+            a[k] = self.rho[j] * (self.S[j] @ q)
+            q -= a[k] * self.Y[j]
+        j = self.latest()
+        y = self.Y[j]
+        gamma = (1.0 / self.rho[j]) / (y @ (D * y))
+        r = gamma * (D * q)
+        for k, j in enumerate(slots):
+            b = self.rho[j] * (self.Y[j] @ r)
+            r += (a[k] - b) * self.S[j]
+        return -r
+
+
+class _Trial:
+    __slots__ = ("alpha", "x", "f", "g", "dphi", "finite")
+
+    def __init__(self, alpha, x, f, g, dphi, finite):
+        self.alpha, self.x, self.f, self.g, self.dphi, self.finite = alpha, x, f, g, dphi, finite
+
+
+def _evaluate(problem: Problem, x: np.ndarray) -> tuple[float, np.ndarray, bool]:
+    f, g = problem.value_and_gradient(x)
+    f = float(f)
+    g = np.asarray(g, dtype=np.float64)
+    if g.shape != x.shape:
+        raise ValueError(f"gradient has shape {g.shape}, expected {x.shape}")
+    finite = bool(np.isfinite(f) and np.isfinite(g).all())
+    return f, g, finite
+
+
+def _preconditioner(problem: Problem, x: np.ndarray, use: bool) -> np.ndarray:
+    if not use:
+        return np.ones_like(x)
+    D = np.asarray(problem.preconditioner(x), dtype=np.float64)
+    if D.shape != x.shape or not np.isfinite(D).all() or not (D > 0).all():
+        raise ValueError("problem.preconditioner(x) must be finite and positive, shape (n,)")
+    return D
+
+
+class LBFGS(Optimizer):
+    """Limited-memory BFGS with diagonal preconditioning and a round-off-robust line search.
+
+    Each iteration:
+
+    1. ``D = problem.preconditioner(x)`` (every ``precondition_every``
+       iterations; ones when ``precondition`` is False).
+    2. Direction ``d = -H·g`` by the two-loop recursion, ``H0 = γ·D``,
+       ``γ = sᵀy / (yᵀDy)`` of the latest pair.  Without pairs (start, reset)
+       ``d = -γ·D·g`` with the last known ``γ`` (1 at the start).  A direction
+       with ``gᵀd ≥ 0`` resets the memory and falls back to ``-γ·D·g``.
+    3. Line search along ``d`` from ``α = 1`` capped by
+       ``problem.max_step(x, d)``; see the module docstring.  Steps are
+       expanded by ``expand`` while the derivative is still steep; a step at
+       the cap is accepted on sufficient decrease alone (a dilute start, where
+       the value is unbounded below until grains touch, moves at the cap).
+    4. The pair ``s = x₊ - x``, ``y = g₊ - g`` is stored when
+       ``yᵀs > curvature_eps·|y|·|s|``.
+    5. ``problem.rebase(x)`` (memory reset and re-evaluation when it returns a
+       new vector), then ``problem.check(x)`` once, then the callback.
+
+    Convergence is decided only by ``problem.check``.  Per-iteration work is
+    ``O(n·memory)`` vector operations plus the line-search evaluations
+    (usually one).
+    """
+
+    Params = LBFGSParams
+
+    def minimize(self, problem: Problem, x0: np.ndarray,
+                 callback: Callable[[IterationInfo], bool | None] | None = None,
+                 max_iterations: int | None = None) -> OptimizeResult:
+        p = self.params
+        maxit = p.max_iterations if max_iterations is None else int(max_iterations)
+        x = np.array(x0, dtype=np.float64, copy=True)
+        if x.ndim != 1:
+            raise ValueError(f"x0 must be a flat vector, got shape {x.shape}")
+        n = x.size
+        f, g, finite = _evaluate(problem, x)
+        nev = 1
+        if not finite:
+            return OptimizeResult(x, f, g, 0, nev, False, "non-finite value or gradient at x0")
+        chk = problem.check(x)
+        if chk.converged:
+            return OptimizeResult(x, f, g, 0, nev, True, "converged at x0", chk)
+
+        mem = _Memory(p.memory, n)
+        gamma = 1.0          # scale of H0 when no pair is stored
+        alpha_scale = 1.0    # shrinks the first trial after a failed search
+        failures = 0
+        it = 0
+        D = None
+        since_D = 0
+        message = "maximum number of iterations reached"
+
+        while it < maxit:
+            if D is None or since_D >= p.precondition_every:
+                D = _preconditioner(problem, x, p.precondition)
+                since_D = 0
+            steepest = mem.count == 0
+            if steepest:
+                d = -gamma * (D * g)
+            else:
+                d = mem.direction(g, D)
+            dphi0 = float(g @ d)
+            if not (np.isfinite(dphi0) and dphi0 < 0.0):
+                mem.reset()
+                steepest = True
+                d = -gamma * (D * g)
+                dphi0 = float(g @ d)
+                if not (np.isfinite(dphi0) and dphi0 < 0.0):
+                    message = "zero gradient but the problem's check is not satisfied"
+                    break
+            amax = float(problem.max_step(x, d))
+            if not amax > 0.0:
+                message = f"problem.max_step returned {amax}: no admissible step"
+                break
+            alpha0 = min(alpha_scale, amax)
+            ok, acc, lo, last, nls = self._line_search(problem, x, f, d, dphi0, alpha0, amax)
+            nev += nls
+            if ok:
+                failures = 0
+                alpha_scale = 1.0
+            else:
+                failures += 1
+                mem.reset()
+                if failures >= p.max_failures:
+                    message = (f"line search failed {failures} times in a row (last along "
+                               f"{'steepest descent' if steepest else 'L-BFGS direction'}); "
+                               "the value or gradient may be too noisy for the requested tolerance")
+                    break
+                if lo is None:
+                    # no admissible progress: retry steepest descent with a shorter first trial
+                    alpha_scale = (alpha_scale if steepest else 1.0) * 1e-3
+                    continue
+                acc = lo
+            xn = acc.x
+            if acc is not last:
+                # the problem's check expects the latest evaluation at the accepted point
+                fn, gn, _ = _evaluate(problem, xn)
+                nev += 1
+                acc = _Trial(acc.alpha, xn, fn, gn, float(gn @ d), True)
+            s = xn - x
+            y = acc.g - g
+            sy = float(s @ y)
+            if sy > p.curvature_eps * np.linalg.norm(s) * np.linalg.norm(y):
+                mem.push(s, y, sy)
+                gamma = sy / float(y @ (D * y))
+            x, f, g = xn, acc.f, acc.g
+            it += 1
+            since_D += 1
+
+            xr = problem.rebase(x)
+            if xr is not None:
+                x = np.array(xr, dtype=np.float64, copy=True)
+                f, g, finite = _evaluate(problem, x)
+                nev += 1
+                if not finite:
+                    message = "non-finite value or gradient after problem.rebase"
+                    chk = problem.check(x)
+                    break
+                mem.reset()
+                D = None
+            chk = problem.check(x)
+            stop = False
+            if callback is not None:
+                stop = bool(callback(IterationInfo(it, nev, x.copy(), f, g.copy(), chk)))
+            if chk.converged:
+                return OptimizeResult(x, f, g, it, nev, True, "converged", chk)
+            if stop:
+                message = "stopped by callback"
+                break
+        return OptimizeResult(x, f, g, it, nev, bool(chk.converged), message, chk)
+
+    def _line_search(self, problem: Problem, x: np.ndarray, f0: float, d: np.ndarray,
+                     dphi0: float, alpha: float, amax: float):
+        """Search ``φ(α) = f(x + α·d)`` for an acceptable step.
+
+        Returns ``(ok, accepted, lo, last, evaluations)``: ``accepted`` the
+        accepted trial when ``ok``; otherwise ``lo`` is the furthest admissible
+        trial found (negative slope, value not above the noise level) or
+        ``None``; ``last`` is the latest evaluated trial.
+        """
+        p = self.params
+        c1, c2 = p.c1, p.c2
+        eps_f = p.value_noise_ulps * _EPS * abs(f0)
+        lo = _Trial(0.0, x, f0, None, dphi0, True)
+        hi = None
+        width_prev = np.inf
+        nev = 0
+        last = None
+        while nev < p.max_linesearch:
+            xt = x + alpha * d
+            if alpha <= lo.alpha or np.array_equal(xt, lo.x) or (hi is not None and alpha >= hi.alpha):
+                break  # the step is below the resolution of x
+            ft, gt, finite = _evaluate(problem, xt)
+            nev += 1
+            dphi = float(gt @ d) if finite else np.nan
+            finite = finite and np.isfinite(dphi)
+            t = _Trial(alpha, xt, ft, gt, dphi, finite)
+            last = t
+            if finite:
+                armijo = ft <= f0 + c1 * alpha * dphi0
+                if armijo and dphi >= c2 * dphi0:
+                    return True, t, None, t, nev
+                value_ok = armijo or ft <= f0 + eps_f
+                if value_ok and (2.0 * c1 - 1.0) * dphi0 >= dphi >= c2 * dphi0:
+                    return True, t, None, t, nev  # approximate Wolfe (Hager-Zhang)
+                if dphi >= 0.0 or not value_ok:
+                    hi = t
+                else:
+                    lo = t
+                    if hi is None and alpha >= amax * (1.0 - 1e-12):
+                        return True, t, None, t, nev  # at the cap, still descending
+            else:
+                hi = t
+                amax = min(amax, alpha)
+
+            # next trial
+            if hi is None:
+                alpha = min(amax, p.expand * alpha)
+                continue
+            width = hi.alpha - lo.alpha
+            a_new = np.nan
+            if width > 0.66 * width_prev:
+                a_new = lo.alpha + 0.5 * width  # bracket did not shrink enough: bisect
+            elif not hi.finite:
+                a_new = lo.alpha + 0.2 * width
+            elif hi.dphi >= 0.0 and hi.dphi > lo.dphi:
+                # secant root of the directional derivative
+                a_new = lo.alpha - lo.dphi * width / (hi.dphi - lo.dphi)
+            else:
+                # value rose while the slope stays negative: quadratic through (lo, lo', hi)
+                curv = hi.f - lo.f - lo.dphi * width
+                if curv > 0.0:
+                    a_new = lo.alpha - lo.dphi * width * width / (2.0 * curv)
+            if not np.isfinite(a_new):
+                a_new = lo.alpha + 0.5 * width
+            a_new = min(max(a_new, lo.alpha + 1e-3 * width), hi.alpha - 0.1 * width)
+            alpha = a_new
+            width_prev = width
+        return False, None, (lo if lo.alpha > 0.0 else None), last, nev

@@ -1,0 +1,45 @@
+"""Protocols: schedules of minimizations.
+
+A protocol is a value: a list of :class:`Stage` s known before the run starts
+(a pressure ladder, a shear-stress path), each minimized from the end of the
+previous one, and a summary of the stages' results.  Because the schedule is
+known up front, a killed run resumes at the stage where it stopped.
+"""
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .._plugin import Plugin
+
+
+@dataclass
+class Stage:
+    """One minimization of a protocol.
+
+    Attributes
+    ----------
+    label : str
+    pressure : float
+        External pressure (energy/length³).
+    deviatoric : ndarray (3, 3)
+        External deviatoric stress (reference-cell form, see :mod:`granular.enthalpy`).
+    """
+
+    label: str
+    pressure: float
+    deviatoric: np.ndarray = field(default_factory=lambda: np.zeros((3, 3)))
+
+
+class Protocol(Plugin, ABC):
+    """A schedule of minimizations and the summary of their results."""
+
+    @abstractmethod
+    def stages(self, pressure: float, deviatoric: np.ndarray) -> list[Stage]:
+        """The schedule, given the spec's external stress."""
+
+    def summarize(self, stage_results: list[dict]) -> dict:
+        """Protocol-level figures from the per-stage summaries (default: none)."""
+        return {}

@@ -1,0 +1,196 @@
+"""The stage loop of a run: minimizations, history, checkpoints, resume, summary."""
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .io import hdf5
+from .simulation import HISTORY_COLUMNS, RunResult
+
+SUMMARY_KEYS = ("n_grains", "density", "pressure_ext", "pressure_ratio", "max_shear_ratio",
+                "iterations", "evaluations", "wall_time_s", "converged")
+
+
+class ProgressDisplay:
+    """One status line on stderr (tqdm): iteration, density, p_int/p_ext, residual, elapsed."""
+
+    def __init__(self, total_stages: int):
+        from tqdm import tqdm
+
+        self.bar = tqdm(total=None, file=sys.stderr, unit="it", dynamic_ncols=True, mininterval=0.5,
+                        bar_format="{desc} {n_fmt} it [{elapsed}, {rate_fmt}] {postfix}")
+        self.total = total_stages
+        self._n = 0
+
+    def update(self, stage: int, label: str, iteration: int, res: dict):
+        self.bar.set_description_str(f"stage {stage + 1}/{self.total} {label}", refresh=False)
+        self.bar.set_postfix_str(
+            f"φ={res['density']:.5f} p_int/p={res['pressure_ratio']:.6f} "
+            f"force={res['force']:.2e} stress={res['stress']:.2e} Z={res['n_contacts']}", refresh=False)
+        self.bar.update(iteration - self._n)
+        self._n = iteration
+
+    def next_stage(self):
+        self._n = 0
+        self.bar.reset()
+
+    def close(self):
+        self.bar.close()
+
+
+def execute(sim, out=None, progress=False, resume=False) -> RunResult:
+    """Run ``sim``'s protocol (see :meth:`granular.simulation.Simulation.run`)."""
+    spec = sim.spec
+    out = None if out is None else hdf5.check_writable(out)
+    pressure = spec.stress.pressure
+    tau = np.array(spec.stress.deviatoric, dtype=float)
+    stages = sim.protocol.stages(pressure, tau)
+    provenance = sim.provenance()
+    history = {c: [] for c in HISTORY_COLUMNS}
+    done: list[dict] = []
+    start_stage, checkpoint = 0, None
+    totals = {"iterations": 0, "evaluations": 0, "wall": 0.0}
+    if resume:
+        if out is None:
+            raise ValueError("resume needs the run file")
+        data = hdf5.read_run(out)
+        if data.get("complete"):
+            state = hdf5.read_state(out, shapes=sim.shapes)
+            return _result_from_file(sim, data, state)
+        ck = data.get("checkpoint")
+        if ck is None:
+            raise hdf5.RunFileError(f"{out}: has no checkpoint to resume from")
+        done = [data["stages"][str(k)] for k in range(len(data.get("stages", {})))]
+        for c in HISTORY_COLUMNS:
+            history[c] = list(np.asarray(data["history"].get(c, [])))
+        start_stage = int(ck["stage"])
+        totals = {"iterations": int(ck["iterations"]), "evaluations": int(ck["evaluations"]),
+                  "wall": float(ck["wall_time_s"])}
+        state = hdf5.read_state(out, shapes=sim.shapes)
+        checkpoint = ck
+    else:
+        state = sim.initial_state()
+    display = ProgressDisplay(len(stages)) if progress is True else None
+    t_start = time.perf_counter() - totals["wall"]
+    conv = spec.convergence
+    last_write = [time.perf_counter()]
+
+    def save(complete, state_now, ck=None, summary=None):
+        if out is None:
+            return
+        summ = summary or _partial_summary(sim, done, totals, t_start)
+        hdf5.write_run(out, spec_json=spec.model_dump_json(), state=state_now,
+                       history={c: np.asarray(v) for c, v in history.items()},
+                       summary=summ, provenance=provenance, stages=done, complete=complete,
+                       checkpoint=ck)
+        last_write[0] = time.perf_counter()
+
+    try:
+        for k in range(start_stage, len(stages)):
+            stage = stages[k]
+            problem = sim.problem(state, stage.pressure, stage.deviatoric)
+            x0 = problem.x0
+            opt_state = None
+            base_iter = totals["iterations"]
+            base_eval = totals["evaluations"]
+            if checkpoint is not None and int(checkpoint["stage"]) == k and "x" in checkpoint:
+                problem.restore(checkpoint["problem"])
+                x0 = np.asarray(checkpoint["x"], dtype=float)
+                opt_state = checkpoint.get("optimizer")
+                base_iter = int(checkpoint["stage_base_iterations"])
+                base_eval = int(checkpoint["stage_base_evaluations"])
+            checkpoint = None
+
+            def observer(info, k=k, stage=stage, problem=problem, base_iter=base_iter, base_eval=base_eval):
+                it = base_iter + info.iteration
+                totals["iterations"] = it
+                totals["evaluations"] = base_eval + problem.evaluations
+                res = info.check.residuals
+                now = time.perf_counter()
+                if info.iteration % spec.output.history_interval == 0 or info.check.converged:
+                    row = dict(res, stage=k, iteration=it, evaluations=totals["evaluations"],
+                               wall_time_s=now - t_start)
+                    for c in HISTORY_COLUMNS:
+                        history[c].append(row[c])
+                if display is not None:
+                    display.update(k, stage.label, info.iteration, res)
+                elif callable(progress):
+                    progress(k, stage, info)
+                if out is not None and now - last_write[0] >= spec.output.checkpoint_interval_s:
+                    totals["wall"] = now - t_start
+                    ck = {"stage": k, "x": np.asarray(info.x), "problem": problem.snapshot(),
+                          "iterations": totals["iterations"], "evaluations": totals["evaluations"],
+                          "wall_time_s": totals["wall"], "stage_base_iterations": base_iter,
+                          "stage_base_evaluations": base_eval}
+                    snap = getattr(info, "snapshot", None)
+                    if snap is not None:
+                        ck["optimizer"] = snap()
+                    save(False, problem.state(info.x), ck)
+                if conv.max_wall_time_s is not None and now - t_start > conv.max_wall_time_s:
+                    return True
+                return None
+
+            kwargs = {}
+            if opt_state is not None:
+                kwargs["resume"] = opt_state
+            result = sim.optimizer.minimize(problem, x0, callback=observer,
+                                            max_iterations=conv.max_iterations, **kwargs)
+            totals["iterations"] = base_iter + result.iterations
+            totals["evaluations"] = base_eval + problem.evaluations
+            summary_k = sim.stage_summary(problem, result.x, result)
+            summary_k["label"] = stage.label
+            done.append(summary_k)
+            state = problem.state(result.x)
+            totals["wall"] = time.perf_counter() - t_start
+            if display is not None:
+                display.next_stage()
+            if k + 1 < len(stages):
+                save(False, state, {"stage": k + 1, "iterations": totals["iterations"],
+                                    "evaluations": totals["evaluations"], "wall_time_s": totals["wall"]})
+    finally:
+        if display is not None:
+            display.close()
+    summary = _partial_summary(sim, done, totals, t_start)
+    summary.update(sim.protocol.summarize(done))
+    save(True, state, None, summary)
+    hist = {c: np.asarray(v) for c, v in history.items()}
+    return RunResult(state.wrapped(), hist, summary, done, spec)
+
+
+def _partial_summary(sim, done, totals, t_start) -> dict:
+    last = done[-1] if done else {}
+    s = {
+        "n_grains": int(len(sim.species)),
+        "density": last.get("density", float("nan")),
+        "pressure_ext": last.get("pressure_ext", sim.spec.stress.pressure),
+        "pressure_ratio": last.get("pressure_ratio", float("nan")),
+        "max_shear_ratio": last.get("max_shear_ratio", float("nan")),
+        "iterations": int(totals["iterations"]),
+        "evaluations": int(totals["evaluations"]),
+        "wall_time_s": float(time.perf_counter() - t_start),
+        "converged": bool(done) and all(d.get("converged", False) for d in done),
+    }
+    for key in ("force_residual", "torque_residual", "stress_residual", "enthalpy", "energy",
+                "n_contacts", "contact_number", "n_rattlers", "mean_contact_depth", "message"):
+        if key in last:
+            s[key] = last[key]
+    for key in ("modulus", "epsilon"):
+        if key in sim.spec.potential:
+            s[key] = sim.spec.potential[key]
+    s["stages"] = len(done)
+    return s
+
+
+def _result_from_file(sim, data, state):
+    keys = set(SUMMARY_KEYS) | {"force_residual", "torque_residual", "stress_residual", "enthalpy",
+                                "energy", "n_contacts", "contact_number", "n_rattlers",
+                                "mean_contact_depth", "message", "modulus", "epsilon", "stages",
+                                "jamming_density", "jamming_density_error", "fit_slope", "fit_points"}
+    summary = {k: data[k] for k in keys if k in data}
+    stages = [data["stages"][str(k)] for k in range(len(data.get("stages", {})))]
+    hist = {c: np.asarray(v) for c, v in data.get("history", {}).items()}
+    return RunResult(state.wrapped(), hist, summary, stages, sim.spec)

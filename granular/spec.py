@@ -1,0 +1,262 @@
+"""Run specs: declarative, validated descriptions of a jamming run.
+
+A run spec is data (JSON); the objects it names are behaviour.  Each plugin
+entry is ``{"kind": <registered name>, **parameters}``; the plugin class is
+loaded lazily from the registry and its own parameter model (``extra="forbid"``)
+validates the parameters.  Unknown fields, unknown plugins, wrong types,
+NaN/inf and out-of-range numbers are errors that name the field.
+
+Units
+-----
+Lengths are in the unit of the shapes' sizes (polyhedra default to unit volume,
+spheres to the diameter given), energies in the potential's scale (``epsilon``
+for harmonic spheres, ``modulus`` Y × length³ for the overlap-volume
+potential), and the pressure and the deviatoric stress in energy/length³ (so a
+pressure of 1e-4 with ``modulus`` 1 is the paper's ``p = 1e-4 Y``).
+"""
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Annotated, Any, Literal, Union
+
+from pydantic import (AfterValidator, BaseModel, ConfigDict, Field, ValidationError,
+                      field_validator, model_validator)
+
+from . import registry
+
+
+class Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, validate_default=True)
+
+
+def _validate_plugin(role: str):
+    def check(value: Any) -> dict:
+        if not isinstance(value, dict):
+            raise ValueError(f"expected an object with a 'kind' naming a {role[:-1]}")
+        value = dict(value)
+        kind = value.pop("kind", None)
+        if not isinstance(kind, str):
+            raise ValueError(f"needs a 'kind'; available: {', '.join(registry.available(role))}")
+        try:
+            cls = registry.load(role, kind)
+        except registry.RegistryError as exc:
+            raise ValueError(str(exc)) from None
+        try:
+            params = cls.Params(**value)
+        except ValidationError as exc:
+            msgs = "; ".join(f"{'.'.join(str(p) for p in e['loc']) or kind}: {e['msg']}" for e in exc.errors())
+            raise ValueError(f"{kind}: {msgs}") from None
+        return {"kind": kind, **params.model_dump(mode="json")}
+    return AfterValidator(check)
+
+
+def PluginField(role: str):
+    """Type of a spec field holding one plugin entry of ``role``."""
+    return Annotated[dict[str, Any], _validate_plugin(role)]
+
+
+ShapeEntry = PluginField("shapes")
+PotentialEntry = PluginField("potentials")
+CellEntry = PluginField("cells")
+OptimizerEntry = PluginField("optimizers")
+ProtocolEntry = PluginField("protocols")
+BroadPhaseEntry = PluginField("broadphases")
+AnalysisEntry = PluginField("analyses")
+
+
+class GrainSpec(Strict):
+    """One species: a shape and how many grains of it."""
+
+    shape: ShapeEntry
+    count: int = Field(gt=0, description="Number of grains of this species.")
+
+
+class StressSpec(Strict):
+    """External stress ``σ_ext = p I + τ``."""
+
+    pressure: float = Field(gt=0, description="External pressure p (energy/length³).")
+    deviatoric: list[list[float]] = Field(
+        default_factory=lambda: [[0.0] * 3 for _ in range(3)],
+        description="Deviatoric stress τ (3×3, symmetric, traceless; energy/length³), "
+                    "applied in reference-cell form: T = ½ V0 h0⁻¹ τ h0⁻ᵀ, h0 the cell at the "
+                    "start of each minimization.")
+
+    @field_validator("deviatoric")
+    @classmethod
+    def _dev(cls, v):
+        if len(v) != 3 or any(len(r) != 3 for r in v):
+            raise ValueError("must be a 3×3 matrix")
+        if any(abs(v[a][b] - v[b][a]) > 1e-12 * (1 + abs(v[a][b])) for a in range(3) for b in range(3)):
+            raise ValueError("must be symmetric")
+        tr = v[0][0] + v[1][1] + v[2][2]
+        if abs(tr) > 1e-12 * (1 + sum(abs(x) for r in v for x in r)):
+            raise ValueError(f"must be traceless (trace is {tr}); put the mean stress in 'pressure'")
+        return v
+
+
+class RandomStart(Strict):
+    """Random centroids and uniformly random orientations in a cubic cell at density φ0."""
+
+    kind: Literal["random"] = "random"
+    density: float = Field(0.001, gt=0, lt=1, description="Initial packing fraction φ0.")
+
+
+class FileStart(Strict):
+    """Start from the final (or checkpointed) state of a granular HDF5 file."""
+
+    kind: Literal["file"]
+    path: str
+
+
+InitialSpec = Annotated[Union[RandomStart, FileStart], Field(discriminator="kind")]
+
+
+class ConvergenceSpec(Strict):
+    """When a minimization is done (all relative, dimensionless)."""
+
+    force: float = Field(1e-8, gt=0, description="Largest net force (torque) on a grain over the mean "
+                         "contact force (× mean interaction radius).")
+    stress: float = Field(1e-8, gt=0, description="Largest cell residual: |σ_net,ij|/p for each free "
+                          "metric entry (|p_int/p - 1| for a fixed-shape cell).")
+    max_iterations: int = Field(200_000, gt=0)
+    max_wall_time_s: float | None = Field(None, gt=0, description="Stop (not converged) after this long.")
+
+
+class LimitsSpec(Strict):
+    """Bounds on each optimizer step."""
+
+    displacement: float = Field(0.1, gt=0, description="Largest grain displacement per step, "
+                                "as a fraction of the smallest interaction radius.")
+    rotation: float = Field(0.1, gt=0, le=1.0, description="Largest grain rotation per step (rad).")
+    strain: float = Field(0.05, gt=0, le=0.5, description="Largest principal cell strain per step.")
+
+
+class OutputSpec(Strict):
+    history_interval: int = Field(10, gt=0, description="Record the history every this many iterations.")
+    checkpoint_interval_s: float = Field(60.0, gt=0, description="Write a checkpoint at most this often.")
+
+
+class RunSpec(Strict):
+    """A complete run: grains, interactions, cell, stress, start, protocol, optimizer."""
+
+    version: Literal[1] = 1
+    seed: int = Field(ge=0, description="Seed of every random choice of the run (explicit, required).")
+    grains: list[GrainSpec] = Field(min_length=1)
+    potential: PotentialEntry | None = Field(None, description="Default: harmonic for spheres, "
+                                             "overlap-volume for polyhedra.")
+    cell: CellEntry = Field(default_factory=lambda: {"kind": "variable"})
+    stress: StressSpec
+    initial: InitialSpec = Field(default_factory=RandomStart)
+    protocol: ProtocolEntry = Field(default_factory=lambda: {"kind": "hydrostatic"})
+    optimizer: OptimizerEntry = Field(default_factory=lambda: {"kind": "lbfgs"})
+    broad_phase: BroadPhaseEntry = Field(default_factory=lambda: {"kind": "cell-list"})
+    convergence: ConvergenceSpec = Field(default_factory=ConvergenceSpec)
+    limits: LimitsSpec = Field(default_factory=LimitsSpec)
+    output: OutputSpec = Field(default_factory=OutputSpec)
+    analyses: list[AnalysisEntry] = Field(default_factory=list)
+
+    @model_validator(mode="after")
+    def _compatible(self):
+        shapes = [registry.create("shapes", g.shape) for g in self.grains]
+        if self.potential is None:
+            kind = "harmonic" if all(not s.has_orientation for s in shapes) else "overlap-volume"
+            self.potential = _validate_plugin("potentials").func({"kind": kind})
+        pot = registry.create("potentials", self.potential)
+        bad = [s.kind for s in shapes if not pot.supports(s)]
+        if bad:
+            raise ValueError(f"potential: {self.potential['kind']!r} cannot act between grains of "
+                             f"kind {sorted(set(bad))}")
+        return self
+
+    @property
+    def n_grains(self) -> int:
+        return sum(g.count for g in self.grains)
+
+    @classmethod
+    def from_file(cls, path: str | Path) -> "RunSpec":
+        """Read and validate a JSON spec; errors name the file."""
+        path = Path(path)
+        try:
+            text = path.read_text()
+        except OSError as exc:
+            raise SpecError(f"{path}: cannot read: {exc.strerror}") from None
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise SpecError(f"{path}: not valid JSON: {exc}") from None
+        return cls.from_data(data, source=str(path))
+
+    @classmethod
+    def from_data(cls, data: Any, source: str = "spec") -> "RunSpec":
+        try:
+            return cls.model_validate(data)
+        except ValidationError as exc:
+            raise SpecError(format_errors(exc, source)) from None
+        except registry.RegistryError as exc:
+            raise SpecError(f"{source}: {exc}") from None
+
+    def to_json(self) -> str:
+        return self.model_dump_json(indent=2)
+
+
+class SpecError(ValueError):
+    """A run spec is invalid; the message names the file and field."""
+
+
+def format_errors(exc: ValidationError, source: str) -> str:
+    lines = [f"{source}: invalid run spec ({exc.error_count()} error{'s' * (exc.error_count() > 1)})"]
+    for e in exc.errors():
+        loc = ".".join(str(p) for p in e["loc"]) or "(top level)"
+        msg = e["msg"]
+        if msg.startswith("Value error, "):
+            msg = msg[len("Value error, "):]
+        lines.append(f"  {loc}: {msg}")
+    return "\n".join(lines)
+
+
+def run_spec_schema() -> dict:
+    """JSON Schema of a run spec, with every registered plugin's parameters."""
+    schema = RunSpec.model_json_schema()
+    defs = schema.setdefault("$defs", {})
+    roles = {"shapes": "ShapeEntry", "potentials": "PotentialEntry", "cells": "CellEntry",
+             "optimizers": "OptimizerEntry", "protocols": "ProtocolEntry",
+             "broadphases": "BroadPhaseEntry", "analyses": "AnalysisEntry"}
+    for role, name in roles.items():
+        options = []
+        for kind in registry.available(role):
+            try:
+                cls = registry.load(role, kind)
+            except registry.RegistryError:
+                continue
+            sub = cls.Params.model_json_schema()
+            sub.setdefault("properties", {})
+            sub["properties"] = {"kind": {"const": kind}, **sub["properties"]}
+            sub["required"] = ["kind", *sub.get("required", [])]
+            sub["additionalProperties"] = False
+            sub["title"] = f"{role[:-1]} {kind}"
+            for k, v in sub.pop("$defs", {}).items():
+                defs[k] = v
+            options.append(sub)
+        defs[name] = {"oneOf": options, "title": name}
+    _replace_plugin_refs(schema)
+    return schema
+
+
+def _replace_plugin_refs(schema: dict) -> None:
+    mapping = {"grains": None}
+    props = schema["properties"]
+    for field, name in [("potential", "PotentialEntry"), ("cell", "CellEntry"), ("optimizer", "OptimizerEntry"),
+                        ("protocol", "ProtocolEntry"), ("broad_phase", "BroadPhaseEntry")]:
+        default = props[field].get("default")
+        desc = props[field].get("description")
+        props[field] = {"$ref": f"#/$defs/{name}"}
+        if default is not None:
+            props[field]["default"] = default
+        if desc:
+            props[field]["description"] = desc
+    props["analyses"] = {"type": "array", "items": {"$ref": "#/$defs/AnalysisEntry"}, "default": []}
+    gs = schema["$defs"]["GrainSpec"]["properties"]
+    gs["shape"] = {"$ref": "#/$defs/ShapeEntry"}
+    del mapping

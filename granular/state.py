@@ -1,0 +1,109 @@
+"""The configuration of a packing: cell, lattice coordinates, orientations, species."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+def symmetric_sqrt(g: np.ndarray) -> np.ndarray:
+    """The symmetric positive root ``h = g^(1/2)`` of a metric (3, 3)."""
+    lam, Q = np.linalg.eigh(g)
+    if lam[0] <= 0 or not np.all(np.isfinite(lam)):
+        raise FloatingPointError(f"metric is not positive definite (eigenvalues {lam})")
+    return (Q * np.sqrt(lam)) @ Q.T
+
+
+@dataclass
+class State:
+    """A packing.
+
+    Attributes
+    ----------
+    cell : ndarray, shape (3, 3)
+        Cell matrix ``h``; columns are the lattice vectors (length units).
+        granular keeps it symmetric (``h = g^(1/2)``) during minimization.
+    fractional : ndarray, shape (N, 3)
+        Lattice coordinates ``s`` of the centroids (``r = h s``), not wrapped.
+    orientations : ndarray, shape (N, 4) or None
+        Unit quaternions ``(w, x, y, z)``, body → lab, for every grain; ``None``
+        when no grain has an orientation (spheres).  Grains whose shape has no
+        orientation hold the identity.
+    species : ndarray of int, shape (N,)
+        Species index ``k`` of each grain into ``shapes``.
+    shapes : list of Shape
+        One shape per species.
+    """
+
+    cell: np.ndarray
+    fractional: np.ndarray
+    orientations: np.ndarray | None
+    species: np.ndarray
+    shapes: list = field(default_factory=list)
+
+    def __post_init__(self):
+        self.cell = np.ascontiguousarray(self.cell, dtype=float)
+        self.fractional = np.ascontiguousarray(self.fractional, dtype=float)
+        self.species = np.ascontiguousarray(self.species, dtype=np.int64)
+        if self.orientations is not None:
+            self.orientations = np.ascontiguousarray(self.orientations, dtype=float)
+
+    @property
+    def n_grains(self) -> int:
+        return len(self.fractional)
+
+    @property
+    def volume(self) -> float:
+        """Cell volume ``|det h|``."""
+        return float(abs(np.linalg.det(self.cell)))
+
+    @property
+    def positions(self) -> np.ndarray:
+        """Cartesian centroids ``r = h s``, shape (N, 3)."""
+        return self.fractional @ self.cell.T
+
+    @property
+    def grain_volume(self) -> float:
+        """Total volume of the grains."""
+        vols = np.array([s.volume for s in self.shapes])
+        return float(vols[self.species].sum())
+
+    @property
+    def density(self) -> float:
+        """Packing fraction ``φ = Σ V_p / V``."""
+        return self.grain_volume / self.volume
+
+    @property
+    def oriented(self) -> np.ndarray:
+        """Boolean mask of grains whose shape has an orientation."""
+        flags = np.array([s.has_orientation for s in self.shapes], dtype=bool)
+        return flags[self.species]
+
+    def wrapped(self) -> "State":
+        """A copy with lattice coordinates wrapped into [0, 1)."""
+        s = self.fractional - np.floor(self.fractional)
+        s[s >= 1.0] = 0.0
+        return State(self.cell.copy(), s, None if self.orientations is None else self.orientations.copy(),
+                     self.species.copy(), list(self.shapes))
+
+    def copy(self) -> "State":
+        return State(self.cell.copy(), self.fractional.copy(),
+                     None if self.orientations is None else self.orientations.copy(),
+                     self.species.copy(), list(self.shapes))
+
+    def symmetrized(self) -> "State":
+        """The same packing with a symmetric cell matrix ``h = (hᵀh)^(1/2)``.
+
+        ``h = R h_sym`` (polar decomposition); Cartesian positions and
+        orientations are rotated by ``Rᵀ`` so the packing is unchanged."""
+        g = self.cell.T @ self.cell
+        hs = symmetric_sqrt(g)
+        R = self.cell @ np.linalg.inv(hs)
+        if np.allclose(R, np.eye(3), atol=1e-13):
+            return self.copy()
+        q = None
+        if self.orientations is not None:
+            from scipy.spatial.transform import Rotation
+            rot = Rotation.from_matrix(R.T) * Rotation.from_quat(self.orientations[:, [1, 2, 3, 0]])
+            q = rot.as_quat()[:, [3, 0, 1, 2]]
+        return State(hs, self.fractional.copy(), q, self.species.copy(), list(self.shapes))
