@@ -199,19 +199,34 @@ class EnthalpyProblem:
         return e["value"], e["gradient"].copy()
 
     def preconditioner(self, x: np.ndarray) -> np.ndarray:
-        """Diagonal inverse-curvature estimate: ``1/(k g_aa)`` for lattice coordinates,
-        ``1/(k R²)`` for rotations, ``1/(V C)``-type terms for the cell (see
-        :meth:`Cell.curvature`), with ``k`` the potential's contact stiffness."""
-        s, omega, g, h = self.unpack(x)
-        k = self._stiffness
+        """Diagonal inverse-curvature estimate at ``x``.
+
+        Lattice coordinates of grain ``i``: ``1/(k_i g_aa)``, ``k_i`` the sum of
+        the normal stiffnesses of the grain's contacts (floored at a tenth of
+        the mean, so rattlers and newly touching grains get bounded steps);
+        rotations: ``1/(k_i R_i²)``; cell variables: ``1/∂²H/∂x_c²`` from
+        :meth:`Cell.curvature` with ``V·C ≈ Σ_k k_k |l_k|² / 5`` (affine
+        uniaxial strain of an isotropic contact network).  Without contact
+        data (or contacts) the potential's static stiffness scale is used.
+        """
+        e = self._evaluate(x)
+        ev, g = e["ev"], e["g"]
+        k0 = self._stiffness
+        if ev.grain_stiffness is not None and ev.n_contacts > 0:
+            kg = ev.grain_stiffness
+            kmean = float(kg[kg > 0].mean())
+            k = np.maximum(kg, 0.1 * kmean)
+        else:
+            k = np.full(self.n, k0)
         P = np.empty(self.size)
-        P[self.sl_pos] = np.tile(1.0 / (k * np.diag(g)), self.n)
+        P[self.sl_pos] = (1.0 / (k[:, None] * np.diag(g)[None, :])).ravel()
         if self.n_rot:
             R = self.radii[self.oriented_index]
-            P[self.sl_rot] = np.repeat(1.0 / (k * R * R), 3)
+            P[self.sl_rot] = np.repeat(1.0 / (k[self.oriented_index] * R * R), 3)
         if self.cell.n_variables:
-            # V·C ≈ N k d² (contact stiffness × contact density × d², up to O(1)).
-            bulk = self.n * k * (2.0 * self._mean_radius) ** 2
+            static = self.n * k0 * (2.0 * self._mean_radius) ** 2 / 5.0
+            bulk = ev.bulk_stiffness / 5.0 if ev.bulk_stiffness else 0.0
+            bulk = max(bulk, 1e-2 * static)
             P[self.sl_cell] = 1.0 / self.cell.curvature(g, bulk)
         return P
 
@@ -239,17 +254,25 @@ class EnthalpyProblem:
         return alpha
 
     def rebase(self, x: np.ndarray):
-        """Fold large rotation vectors into the reference orientations."""
-        if not self.n_rot:
-            return None
-        omega = x[self.sl_rot].reshape(self.n_rot, 3)
-        if np.max(np.abs(omega)) < 1.0:
-            return None
-        q = self.orientations(omega)
-        self.q_full = q
-        self.q_ref = q[self.oriented_index].copy()
+        """Fold large rotation vectors into the reference orientations and let the
+        cell strategy move its reference; ``None`` when nothing changed."""
+        changed = False
         x = x.copy()
-        x[self.sl_rot] = 0.0
+        if self.n_rot:
+            omega = x[self.sl_rot].reshape(self.n_rot, 3)
+            if np.max(np.abs(omega)) >= 1.0:
+                q = self.orientations(omega)
+                self.q_full = q
+                self.q_ref = q[self.oriented_index].copy()
+                x[self.sl_rot] = 0.0
+                changed = True
+        if self.cell.n_variables:
+            xc = self.cell.rebase(x[self.sl_cell])
+            if xc is not None:
+                x[self.sl_cell] = xc
+                changed = True
+        if not changed:
+            return None
         self._last = None
         return x
 

@@ -78,24 +78,23 @@ def assert_same_as_brute(s, cell, radii, margin, backends=FAST):
 
 
 def naive_all_images(s, cell, radii, margin):
-    """Oracle for the oracle: every image in a box from a coarser, independent bound
-    (``|Δs|_∞ <= ||h⁻¹||₂ |d|``), for every pair, without wrapping."""
+    """Oracle for the oracle: for every pair, without wrapping, every image in the box
+    ``|Δs_a| <= |row_a(h⁻¹)| · cutoff`` (one spare image each way)."""
     cutoff = 2 * radii.max() + margin
-    frac = s - np.floor(s)          # only to bound the box; distances use s as given
-    reach = int(np.ceil(cutoff * np.linalg.norm(np.linalg.inv(cell), 2))) + 1
-    span = np.arange(-reach, reach + 1)
+    reach = np.ceil(cutoff * np.linalg.norm(np.linalg.inv(cell), axis=1)).astype(int) + 1
+    axes = [np.arange(-m, m + 1) for m in reach]
+    box = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
     out = set()
     for i in range(len(s)):
         for j in range(i, len(s)):
             base = np.floor(s[i]) - np.floor(s[j])
-            grid = np.stack(np.meshgrid(span, span, span, indexing="ij"), -1).reshape(-1, 3) + base
+            grid = box + base
             d = (s[j] - s[i] + grid) @ cell.T
             hit = np.linalg.norm(d, axis=1) < radii[i] + radii[j] + margin
             for n in grid[hit].astype(int).tolist():
                 if i == j and tuple(n) <= (0, 0, 0):
                     continue
                 out.add((i, j, *n))
-    del frac
     return out
 
 
@@ -189,7 +188,7 @@ def test_brute_force_matches_naive_loop_on_small_systems():
 def test_thin_cell_mixes_cells_and_images():
     """One direction with fewer than 3 cells (collapsed to images), the others binned."""
     rng = np.random.default_rng(8)
-    shape = np.diag([6.0, 6.0, 0.35]) @ np.array([[1, 0.5, 0.8], [0, 1, 0.6], [0, 0, 1.0]])
+    shape = np.array([[1, 0.5, 0.8], [0, 1, 0.6], [0, 0, 1.0]]) @ np.diag([6.0, 6.0, 0.35])
     s, cell, radii = system(rng, 300, 0.5, shape=shape)
     ncell, mimg = cell_grid(cell, 2 * radii.max() + 0.2, len(s))
     assert ncell[2] == 1 and ncell[0] >= 3 and ncell[1] >= 3
@@ -326,7 +325,7 @@ def test_verlet_list_rebuilds_when_motion_exceeds_skin():
     assert vl.builds == 2
     assert got.canonical() == BruteForce().pairs(s, h0, radii, vl.margin).canonical()
     # a large strain forces a rebuild too
-    vl.update(s, _strain(rng, 0.3) @ h0)
+    vl.update(s, np.diag([0.75, 1.0, 1.0]) @ h0)   # σ_min(h h0⁻¹) = 0.75
     assert vl.builds == 3
     # a different number of grains as well
     vl2 = VerletList(CellList(), radii[:100])
@@ -338,3 +337,22 @@ def test_verlet_list_rebuilds_when_motion_exceeds_skin():
     vl.invalidate()
     vl.update(s, h0)
     assert vl.builds == 4
+
+
+def test_small_image_outside_the_cell_touching_a_large_grain():
+    """A ghost whose own bounding sphere stays outside the cell can still touch a
+    large grain inside it: ghosts must be chosen with the largest radius added."""
+    cell = np.eye(3) * 10.0
+    s = np.array([[0.05, 0.5, 0.5], [0.9, 0.5, 0.5]])
+    radii = np.array([2.0, 0.2])
+    ref = assert_same_as_brute(s, cell, radii, 0.05)
+    assert ref.canonical() == {(0, 1, -1, 0, 0)}
+
+
+def test_fcl_translation_lookup_survives_hash_collisions(monkeypatch):
+    import granular.broadphase.fcl as fclmod
+    monkeypatch.setattr(fclmod, "_row_keys", lambda x: np.zeros(len(np.asarray(x).reshape(-1, 3)), np.uint64))
+    rng = np.random.default_rng(9)
+    s, cell, radii = system(rng, 80, 0.5, shape=SKEWED)
+    s[3] = s[4]
+    assert_same_as_brute(s, cell, radii, 0.2, backends=[fclmod.FCLBroadPhase])

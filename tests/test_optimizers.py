@@ -190,7 +190,8 @@ class Walled(_Base):
 
 class Rebasing(Quadratic):
     """The quadratic in a parametrization ``y = a·x`` whose scale ``a`` doubles
-    at every 7th ``rebase`` call (an equivalent point, as a cell re-reduction)."""
+    at every 4th ``rebase`` call, three times (an equivalent point, as a cell
+    re-reduction)."""
 
     def __init__(self, **kw):
         super().__init__(**kw)
@@ -207,7 +208,7 @@ class Rebasing(Quadratic):
 
     def rebase(self, x):
         self.calls += 1
-        if self.calls % 7:
+        if self.calls % 4 or self.rebases >= 3:
             return None
         self.rebases += 1
         self.a *= 2.0
@@ -309,7 +310,8 @@ def test_max_step_is_honoured(cls):
     assert p.violations == 0  # no trial point beyond the cap either
     np.testing.assert_allclose(res.x, p.solution(), rtol=1e-9)
     # the linear (dilute) stretch is crossed at the cap, not in tiny steps
-    assert res.iterations < 3 * (p.b.max() / p.cap)
+    first_contact = next(k for k, x in enumerate(xs) if (x >= p.b).any())
+    assert first_contact <= 2 * p.b.min() / p.cap + 30
 
 
 def test_lbfgs_dilute_start_without_cap():
@@ -321,19 +323,24 @@ def test_lbfgs_dilute_start_without_cap():
     np.testing.assert_allclose(res.x, p.solution(), rtol=1e-9)
 
 
-@pytest.mark.parametrize("cls,budget", [(LBFGS, 200), (FIRE, 3000)])
-def test_non_finite_region(cls, budget):
+@pytest.mark.parametrize("cls,budget,params", [
+    (LBFGS, 200, {}),
+    # unscaled unit masses and Δt above the stability limit 2/√10: the first steps overshoot
+    (FIRE, 3000, {"auto_scale": False, "precondition": False, "dt": 1.0, "dt_max": 10.0}),
+])
+def test_non_finite_region(cls, budget, params):
     p = Walled()
-    res = run(cls, p, budget)
+    res = run(cls, p, budget, **params)
     assert res.converged, res.message
     assert p.nonfinite > 0  # the region was actually hit
     np.testing.assert_allclose(res.x, p.c, atol=1e-9)
 
 
-def test_fire_never_moves_into_non_finite_region():
+@pytest.mark.parametrize("auto_scale", [True, False])
+def test_fire_never_moves_into_non_finite_region(auto_scale):
     p = Walled()
     xs = []
-    res = FIRE().minimize(p, p.x0(), callback=lambda info: xs.append(info.x), max_iterations=3000)
+    res = FIRE(auto_scale=auto_scale).minimize(p, p.x0(), callback=lambda info: xs.append(info.x), max_iterations=3000)
     assert res.converged
     assert max(np.linalg.norm(x) for x in xs) < p.R
 
@@ -343,14 +350,14 @@ def test_rebase(cls, budget):
     p = Rebasing()
     res = run(cls, p, budget)
     assert res.converged, res.message
-    assert p.rebases >= 1
-    np.testing.assert_allclose(p.a * res.x, p.c, rtol=0, atol=1e-8)
+    assert p.rebases == 3
+    np.testing.assert_allclose(p.a * res.x, p.c, rtol=0, atol=1e-3)  # cond 1e6, |g| ≤ 1e-10·|g0|
 
 
 def test_lbfgs_gives_up_cleanly_when_tolerance_is_below_noise():
     """A check that can never pass (gradient floor from round-off): the run
     must stop with converged=False and a message, not loop or go NaN."""
-    p = Quadratic(offset=1e8, tol=0.0)
+    p = Quadratic(offset=1e8, tol=-1.0)
     res = run(LBFGS, p, 100000)
     assert not res.converged
     assert "line search failed" in res.message or "zero gradient" in res.message

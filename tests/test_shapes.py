@@ -231,6 +231,13 @@ def test_interior_and_redundant_points_dropped():
              [1.0, 1.0, 1.0 + 1e-12]]   # interior, face centre, edge midpoint, on face, duplicate, near-duplicate
     p = ConvexPolyhedron(vertices=cube + extra)
     assert (len(p.vertices), len(p.faces), len(p.edges)) == (8, 6, 12)
+    # the same, pushed outwards below the merging tolerance (qhull keeps these as hull vertices)
+    eps = 1e-9
+    outside = [[0.5, -eps, -eps], [1 + eps, 0.3, 0.7], [0.5, 0.5, 1 + eps], [1 + eps, 1 + eps, 1 + eps],
+               [-eps, 0.5, 1 + eps], [1 + eps, 1, 0], [1, 1 + eps, 0], [1, 1, -eps]]
+    q = ConvexPolyhedron(vertices=cube + outside)
+    assert (len(q.vertices), len(q.faces), len(q.edges)) == (8, 6, 12)
+    assert np.allclose(np.abs(q.vertices), 0.5, atol=1e-8)
     assert p == ConvexPolyhedron(vertices=cube + extra) and p != ConvexPolyhedron(vertices=cube)
     assert np.allclose(np.sort(np.abs(p.vertices).ravel()), 0.5)
 
@@ -257,6 +264,24 @@ def test_random_points_on_sphere():
     assert len(p.vertices) == 300 and all(len(f) == 3 for f in p.faces)
     assert len(p.vertices) - len(p.edges) + len(p.faces) == 2
     assert p.volume == 1.0 and hull_reference(p.vertices)[0] == pytest.approx(1.0, rel=1e-12)
+
+
+def test_many_coplanar_points_polygonal_prism():
+    th = np.linspace(0, 2 * np.pi, 120, endpoint=False)
+    pts = np.concatenate([np.c_[np.cos(th), np.sin(th), np.full_like(th, z)] for z in (0.0, 1.0)])
+    p = ConvexPolyhedron(vertices=pts.tolist(), volume=None)
+    assert (len(p.vertices), len(p.faces)) == (240, 122)
+    assert sorted(len(f) for f in p.faces) == [4] * 120 + [120, 120]
+    assert p.volume == pytest.approx(0.5 * 120 * np.sin(2 * np.pi / 120), rel=1e-12)
+
+
+def test_fine_noisy_sphere_mesh_is_closed():
+    trimesh = pytest.importorskip("trimesh")
+    x = trimesh.creation.icosphere(subdivisions=3).vertices
+    x = x + np.random.default_rng(0).normal(scale=1e-7, size=x.shape)
+    p = ConvexPolyhedron(vertices=x.tolist())
+    assert len(p.vertices) - len(p.edges) + len(p.faces) == 2
+    assert hull_reference(p.vertices)[0] == pytest.approx(1.0, rel=1e-9)
 
 
 # -- errors ----------------------------------------------------------------------
@@ -447,11 +472,11 @@ def test_mesh_errors(tmp_path):
     trimesh.Trimesh(vertices=box.vertices, faces=box.faces[:-1], process=False).export(open_box)
     with pytest.raises(ValueError, match="open.ply.*not watertight"):
         MeshPolyhedron(path=str(open_box))
-    # zero volume: a flat, closed double-sided triangle pair
+    # zero volume: a closed (watertight) tetrahedron whose four vertices are coplanar
     flat = tmp_path / "flat.obj"
-    trimesh.Trimesh(vertices=[[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 1, 0]],
-                    faces=[[0, 1, 2], [1, 3, 2], [0, 2, 1], [1, 2, 3]], process=False).export(flat)
-    with pytest.raises(ValueError, match="flat.obj"):
+    trimesh.Trimesh(vertices=[[0, 0, 0], [2, 0, 0], [0, 2, 0], [0.5, 0.5, 0]],
+                    faces=[[0, 2, 1], [0, 1, 3], [1, 2, 3], [0, 3, 2]], process=False).export(flat)
+    with pytest.raises(ValueError, match="flat.obj.*zero volume"):
         MeshPolyhedron(path=str(flat))
 
 
@@ -489,7 +514,7 @@ def test_write_your_own_shape():
             tri = [(1, 0), (-0.5, 0.75 ** 0.5), (-0.5, -(0.75 ** 0.5))]
             return [[x, y, z] for x, y in tri for z in (-0.5, 0.5)]
 
-    assert TriangularPrism.Params is SolidParams
+    assert TriangularPrism.Params is SolidParams and TriangularPrism.kind == ""   # kind comes from its entry point
     p = TriangularPrism(volume=3.0)
     assert (len(p.vertices), len(p.faces), p.volume) == (6, 5, 3.0)
     assert sorted(len(f) for f in p.faces) == [3, 3, 4, 4, 4]

@@ -20,6 +20,8 @@ M. P. Allen and D. J. Tildesley, *Computer Simulation of Liquids*, 2nd ed.
 """
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 
 from .._numba import jit
@@ -28,20 +30,24 @@ from .brute import empty_pairs, prepare
 
 
 @jit
-def _grow(i_out, j_out, n_out):
-    cap = 2 * i_out.shape[0]
-    i_new = np.empty(cap, np.int64)
-    j_new = np.empty(cap, np.int64)
-    n_new = np.empty((cap, 3), np.int64)
-    m = i_out.shape[0]
-    i_new[:m] = i_out
-    j_new[:m] = j_out
-    n_new[:m] = n_out
-    return i_new, j_new, n_new
+def _counting_order(key, m, nkeys, within):
+    """Stable order of ``within`` (a permutation of ``range(m)``) by ``key``."""
+    start = np.zeros(nkeys + 1, np.int64)
+    for e in range(m):
+        start[key[e] + 1] += 1
+    for c in range(nkeys):
+        start[c + 1] += start[c]
+    out = np.empty(m, np.int64)
+    for e in range(m):
+        f = within[e]
+        c = key[f]
+        out[start[c]] = f
+        start[c] += 1
+    return out
 
 
 @jit
-def _cell_pairs(sw, k, h, radii, margin, ncell, mimg):
+def _cell_pairs(sw, k, h, radii, margin, ncell, mimg, i_out, j_out, n_out):
     """Pairs within ``radii_i + radii_j + margin``.
 
     Parameters
@@ -53,11 +59,18 @@ def _cell_pairs(sw, k, h, radii, margin, ncell, mimg):
     margin : float.
     ncell : (3,) int64, cells per direction (>= 3, or 1 for a collapsed one).
     mimg : (3,) int64, image range of collapsed directions (ignored otherwise).
+    i_out, j_out : (cap,) int64 and n_out : (cap, 3) int64, scratch space for
+        the unsorted pairs (reused between calls: fresh large arrays cost page
+        faults comparable to the search itself).
 
     Returns
     -------
-    i, j : (M,) int64 and n : (M, 3) int64, sorted by (i, j, n).
+    i, j : (M,) int64 and n : (M, 3) float64, sorted by (i, j, n); ``M`` the
+    number of pairs.  If ``M > cap`` the arrays are empty and the caller
+    retries with ``cap >= M`` (no array is reallocated inside the loops: numba
+    would then refcount the arrays in the innermost loop, ~20× slower).
     """
+    cap = i_out.shape[0]
     N = sw.shape[0]
     nx, ny, nz = ncell[0], ncell[1], ncell[2]
     ncells = nx * ny * nz
@@ -107,13 +120,7 @@ def _cell_pairs(sw, k, h, radii, margin, ncell, mimg):
                     sten[ns, 2] = dz
                     ns += 1
 
-    cap = max(16, 8 * N)
-    i_out = np.empty(cap, np.int64)
-    j_out = np.empty(cap, np.int64)
-    n_out = np.empty((cap, 3), np.int64)
     m = 0
-    t = np.empty(3)
-    sh = np.empty(3, np.int64)
     for cx in range(nx):
         for cy in range(ny):
             for cz in range(nz):
@@ -127,24 +134,25 @@ def _cell_pairs(sw, k, h, radii, margin, ncell, mimg):
                     ey = cy + sten[st, 1]
                     ez = cz + sten[st, 2]
                     # floor division / modulo: neighbour cell and image shift
-                    sh[0] = ex // nx
-                    sh[1] = ey // ny
-                    sh[2] = ez // nz
-                    ex -= sh[0] * nx
-                    ey -= sh[1] * ny
-                    ez -= sh[2] * nz
+                    sh0 = ex // nx
+                    sh1 = ey // ny
+                    sh2 = ez // nz
+                    ex -= sh0 * nx
+                    ey -= sh1 * ny
+                    ez -= sh2 * nz
                     c2 = (ex * ny + ey) * nz + ez
                     b0 = start[c2]
                     b1 = start[c2 + 1]
                     if b0 == b1:
                         continue
-                    for a in range(3):
-                        t[a] = h[a, 0] * sh[0] + h[a, 1] * sh[1] + h[a, 2] * sh[2]
+                    t0 = h[0, 0] * sh0 + h[0, 1] * sh1 + h[0, 2] * sh2
+                    t1 = h[1, 0] * sh0 + h[1, 1] * sh1 + h[1, 2] * sh2
+                    t2 = h[2, 0] * sh0 + h[2, 1] * sh1 + h[2, 2] * sh2
                     zero = sten[st, 0] == 0 and sten[st, 1] == 0 and sten[st, 2] == 0
                     for qa in range(a0, a1):
-                        xa0 = xs[qa, 0] - t[0]
-                        xa1 = xs[qa, 1] - t[1]
-                        xa2 = xs[qa, 2] - t[2]
+                        xa0 = xs[qa, 0] - t0
+                        xa1 = xs[qa, 1] - t1
+                        xa2 = xs[qa, 2] - t2
                         ra = rs[qa] + margin
                         qb_start = qa + 1 if zero else b0
                         for qb in range(qb_start, b1):
@@ -153,42 +161,47 @@ def _cell_pairs(sw, k, h, radii, margin, ncell, mimg):
                             d2 = xs[qb, 2] - xa2
                             lim = ra + rs[qb]
                             if d0 * d0 + d1 * d1 + d2 * d2 < lim * lim:
-                                if m == i_out.shape[0]:
-                                    i_out, j_out, n_out = _grow(i_out, j_out, n_out)
+                                if m >= cap:
+                                    m += 1
+                                    continue
                                 p = order[qa]
                                 q = order[qb]
                                 # s = sw + k:  n = n' - k_q + k_p
-                                if p <= q:
-                                    i_out[m] = p
-                                    j_out[m] = q
-                                    for a in range(3):
-                                        n_out[m, a] = sh[a] - k[q, a] + k[p, a]
-                                else:
-                                    i_out[m] = q
-                                    j_out[m] = p
-                                    for a in range(3):
-                                        n_out[m, a] = -(sh[a] - k[q, a] + k[p, a])
+                                n0 = sh0 - k[q, 0] + k[p, 0]
+                                n1 = sh1 - k[q, 1] + k[p, 1]
+                                n2 = sh2 - k[q, 2] + k[p, 2]
+                                if p > q:
+                                    p, q = q, p
+                                    n0, n1, n2 = -n0, -n1, -n2
+                                i_out[m] = p
+                                j_out[m] = q
+                                n_out[m, 0] = n0
+                                n_out[m, 1] = n1
+                                n_out[m, 2] = n2
                                 m += 1
 
-    # --- deterministic order: by (i, j), then n within equal (i, j) ---------
-    key = np.empty(m, np.int64)
-    for e in range(m):
-        key[e] = i_out[e] * N + j_out[e]
-    perm = np.argsort(key, kind="mergesort")
+    if m > cap:
+        return np.empty(0, np.int64), np.empty(0, np.int64), np.empty((0, 3)), m
+    # --- deterministic order: LSD radix sort (stable counting sorts by j, then
+    # by i), then the rare runs of one (i, j) with several images by n --------
+    perm_j = _counting_order(j_out, m, N, np.arange(m))
+    perm = _counting_order(i_out, m, N, perm_j)
     i_s = np.empty(m, np.int64)
     j_s = np.empty(m, np.int64)
-    n_s = np.empty((m, 3), np.int64)
+    n_s = np.empty((m, 3))
     for e in range(m):
         f = perm[e]
         i_s[e] = i_out[f]
         j_s[e] = j_out[f]
-        n_s[e] = n_out[f]
+        n_s[e, 0] = n_out[f, 0]
+        n_s[e, 1] = n_out[f, 1]
+        n_s[e, 2] = n_out[f, 2]
     e = 0
-    while e < m:                       # runs of one (i, j): several images (tiny cells)
+    while e < m:
         g = e + 1
-        while g < m and key[perm[g]] == key[perm[e]]:
+        while g < m and i_s[g] == i_s[e] and j_s[g] == j_s[e]:
             g += 1
-        for u in range(e + 1, g):      # insertion sort of the run by n
+        for u in range(e + 1, g):          # insertion sort of the run by n
             v = u
             while v > e and (n_s[v, 0] < n_s[v - 1, 0] or (
                     n_s[v, 0] == n_s[v - 1, 0] and (n_s[v, 1] < n_s[v - 1, 1] or (
@@ -199,7 +212,7 @@ def _cell_pairs(sw, k, h, radii, margin, ncell, mimg):
                     n_s[v - 1, a] = tmp
                 v -= 1
         e = g
-    return i_s, j_s, n_s
+    return i_s, j_s, n_s, m
 
 
 def cell_grid(cell: np.ndarray, cutoff: float, n_grains: int, max_cells: int | None = None):
@@ -239,5 +252,18 @@ class CellList(BroadPhase):
         if cutoff <= 0.0:
             return empty_pairs()
         ncell, mimg = cell_grid(h, cutoff, len(sw))
-        i, j, n = _cell_pairs(sw, k, h, r, margin, ncell, mimg)
-        return PairList(i, j, n.astype(np.float64))
+        i, j, n, m = _cell_pairs(sw, k, h, r, margin, ncell, mimg, *self._buffers(8 * len(sw)))
+        if len(i) != m:                              # scratch too small: grow, redo
+            i, j, n, m = _cell_pairs(sw, k, h, r, margin, ncell, mimg,
+                                     *self._buffers(m + m // 4))
+        return PairList(i, j, n)
+
+    def _buffers(self, cap: int):
+        """Per-thread scratch arrays with room for at least ``cap`` pairs."""
+        local = self.__dict__.setdefault("_local", threading.local())
+        buf = getattr(local, "buf", None)
+        if buf is None or len(buf[0]) < cap:
+            cap = max(cap, 64)
+            buf = (np.empty(cap, np.int64), np.empty(cap, np.int64), np.empty((cap, 3), np.int64))
+            local.buf = buf
+        return buf

@@ -11,7 +11,9 @@ sphere *grown by* ``ρ_max`` reaches into the cell.  (The image's own sphere
 need not: a large grain ``i`` near a face touches small images that stay
 outside.)  That is tested conservatively slab by slab in lattice coordinates,
 ``-D_j / w_a < s_a + n_a < 1 + D_j / w_a`` with ``D_j = ρ_j + ρ_max``, which
-is exact for any triclinic cell.  Ghost–ghost candidates are dropped, the two
+is exact for any triclinic cell.  Originals and ghosts live in two AABB trees
+(originals against themselves, then against the ghosts), so ghost–ghost
+overlaps are never reported; the two
 copies of every pair across a face are merged, and the candidates (FCL's
 AABB overlaps) are filtered by the exact distance criterion.
 
@@ -61,10 +63,53 @@ def ghost_images(sw: np.ndarray, cell: np.ndarray, reach: np.ndarray):
     return grain, image
 
 
-def _lookup(keys_sorted: np.ndarray, query: np.ndarray):
-    lo = np.searchsorted(keys_sorted, query, side="left")
-    hi = np.searchsorted(keys_sorted, query, side="right")
-    return lo, hi
+_MIX = np.array([0x9E3779B97F4A7C15, 0xC2B2AE3D27D4EB4F, 0x165667B19E3779F9], dtype=np.uint64)
+
+
+def _row_keys(x: np.ndarray) -> np.ndarray:
+    """A 64-bit hash of each row's exact bit pattern, shape (M,)."""
+    bits = np.ascontiguousarray(x, dtype=np.float64).view(np.uint64).reshape(-1, 3)
+    with np.errstate(over="ignore"):
+        k = bits * _MIX
+        k = k[:, 0] ^ (k[:, 1] >> np.uint64(1)) ^ (k[:, 2] << np.uint64(1)) ^ k[:, 1] ^ k[:, 2]
+    return k
+
+
+def _match_rows(rows: np.ndarray, queries: list[np.ndarray]):
+    """Find bit-identical rows.
+
+    Returns ``order`` (a permutation of the rows) and, for each query array,
+    ranges ``[lo, hi)`` such that ``rows[order[lo:hi]]`` are exactly the rows
+    equal to each query row (several only for coincident objects).  Rows are
+    sorted by a 64-bit hash of their bits; if two different rows share a hash,
+    an exact lexicographic sort is used instead (slower, never wrong).
+    """
+    keys = _row_keys(rows)
+    order = np.argsort(keys, kind="stable")
+    ks = keys[order]
+    rb = rows.view(np.uint64).reshape(-1, 3)[order]
+    dup = ks[1:] == ks[:-1]
+    if np.any(np.any(rb[1:][dup] != rb[:-1][dup], axis=1)):
+        rec = np.dtype([("x", "u8"), ("y", "u8"), ("z", "u8")])
+        keys = np.ascontiguousarray(rows.view(np.uint64).reshape(-1, 3)).view(rec).ravel()
+        order = np.argsort(keys, kind="stable")
+        ks = keys[order]
+        to_key = lambda q: np.ascontiguousarray(q).view(np.uint64).reshape(-1, 3).view(rec).ravel()
+    else:
+        to_key = _row_keys
+    out = []
+    for q in queries:
+        qk = to_key(q)
+        lo = np.searchsorted(ks, qk, side="left")
+        hi = np.searchsorted(ks, qk, side="right")
+        ok = hi > lo
+        if ok.all():
+            ok = np.all(rows[order[lo]].view(np.uint64).reshape(-1, 3)
+                        == np.ascontiguousarray(q).view(np.uint64).reshape(-1, 3), axis=1)
+        if not ok.all():
+            raise RuntimeError("FCL reported an object that is not registered")
+        out.append((lo, hi))
+    return order, out
 
 
 class FCLBroadPhase(BroadPhase):
@@ -87,9 +132,15 @@ class FCLBroadPhase(BroadPhase):
 
         objs = [fcl.CollisionObject(fcl.Sphere(float(rho[g])), fcl.Transform(x))
                 for g, x in zip(grain.tolist(), pos)]
-        manager = fcl.DynamicAABBTreeCollisionManager()
-        manager.registerObjects(objs)
-        manager.setup()
+        # Originals and ghosts in two trees: originals against themselves and
+        # against the ghosts, so ghost–ghost overlaps never reach Python.
+        originals = fcl.DynamicAABBTreeCollisionManager()
+        originals.registerObjects(objs[:n_grains])
+        originals.setup()
+        ghosts = fcl.DynamicAABBTreeCollisionManager()
+        if len(objs) > n_grains:
+            ghosts.registerObjects(objs[n_grains:])
+            ghosts.setup()
 
         # Read back the translations FCL holds (bit-identical to what it tests).
         held = np.array([o.getTranslation() for o in objs]).reshape(-1, 3)
@@ -101,24 +152,18 @@ class FCLBroadPhase(BroadPhase):
             record(o2.getTranslation())
             return False
 
-        manager.collide(fcl.CollisionData(), callback)
+        data = fcl.CollisionData()
+        originals.collide(data, callback)
+        if len(objs) > n_grains:
+            originals.collide(ghosts, data, callback)
         if not trans:
             return empty_pairs()
         cand = np.array(trans).reshape(-1, 2, 3)
 
-        # translation → object: sort the held translations lexicographically and
-        # look candidates up; coincident objects give a range, expanded below.
-        rec = np.dtype([("x", "f8"), ("y", "f8"), ("z", "f8")])
-        held_keys = np.ascontiguousarray(held).view(rec).ravel()
-        order = np.argsort(held_keys, kind="stable")
-        keys_sorted = held_keys[order]
-        qa = np.ascontiguousarray(cand[:, 0]).view(rec).ravel()
-        qb = np.ascontiguousarray(cand[:, 1]).view(rec).ravel()
-        lo_a, hi_a = _lookup(keys_sorted, qa)
-        lo_b, hi_b = _lookup(keys_sorted, qb)
+        # translation → object (exact bit patterns; coincident objects give a
+        # range of candidates, expanded below)
+        order, ((lo_a, hi_a), (lo_b, hi_b)) = _match_rows(held, [cand[:, 0], cand[:, 1]])
         ca, cb = hi_a - lo_a, hi_b - lo_b
-        if np.any(ca == 0) or np.any(cb == 0):
-            raise RuntimeError("FCL reported an object that is not registered")
         if np.all(ca == 1) and np.all(cb == 1):
             oa, ob = order[lo_a], order[lo_b]
         else:

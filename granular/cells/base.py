@@ -33,6 +33,11 @@ class Cell(Plugin, ABC):
         """Fix the reference metric (shape (3, 3), symmetric positive definite)."""
         self.g_ref = np.array(g_ref, dtype=float)
 
+    def rebase(self, xc: np.ndarray) -> np.ndarray | None:
+        """Re-bind the reference to the current metric when the variables have
+        drifted far from it; return the new variables, or ``None`` if unchanged."""
+        return None
+
     @property
     @abstractmethod
     def n_variables(self) -> int:

@@ -88,21 +88,78 @@ class MaskedCell(Cell):
 
 
 class VariableParams(Parameters):
-    pass
+    rebase_strain: float = Field(0.1, gt=0, le=0.4, description="Re-base the strain variables "
+                                 "when a component exceeds this (dimensionless).")
 
 
-class VariableCell(MaskedCell):
-    """All six metric entries free: the paper's variable cell (``h = g^(1/2)``)."""
+class VariableCell(Cell):
+    """All six metric components free: the paper's variable cell (``h = g^(1/2)``).
+
+    The six variables are the components of a symmetric strain ``ε`` relative
+    to a reference cell ``h_r`` (symmetric): ``g = h_r (I + 2ε) h_r`` — a
+    linear, invertible map of the six metric entries, so the free space is
+    exactly the paper's.  In these variables the pressure term's gradient is
+    isotropic, so a dilute packing with no contacts compresses without changing
+    shape (in raw metric entries a diagonal preconditioner lets unresisted shear
+    modes drift until the cell collapses into a slab).  The reference is moved
+    to the current cell when a strain component exceeds ``rebase_strain``
+    (optimizer memory is then reset).  Variables are ordered
+    ``(ε_xx, ε_yy, ε_zz, ε_yz, ε_xz, ε_xy)``; an off-diagonal variable is the
+    shared ``ε_ab = ε_ba``.
+    """
 
     Params = VariableParams
 
     def bind(self, g_ref):
-        Cell.bind(self, g_ref)
-        self._index = list(METRIC_INDEX)
+        super().bind(g_ref)
+        from ..state import symmetric_sqrt
+
+        self._hr = symmetric_sqrt(self.g_ref)
 
     @property
     def n_variables(self) -> int:
         return 6
+
+    @staticmethod
+    def _sym(x):
+        e = np.empty((3, 3))
+        for v, (a, b) in zip(x, METRIC_INDEX):
+            e[a, b] = e[b, a] = v
+        return e
+
+    def variables(self, g):
+        hinv = np.linalg.inv(self._hr)
+        e = 0.5 * (hinv @ g @ hinv - np.eye(3))
+        return np.array([e[a, b] for a, b in METRIC_INDEX])
+
+    def metric(self, xc):
+        g = self._hr @ (np.eye(3) + 2.0 * self._sym(xc)) @ self._hr
+        return 0.5 * (g + g.T)
+
+    def direction(self, dxc):
+        return 2.0 * self._hr @ self._sym(dxc) @ self._hr
+
+    def gradient(self, D):
+        A = 2.0 * self._hr @ D @ self._hr
+        return np.array([_entry_weight(a, b) * A[a, b] for a, b in METRIC_INDEX])
+
+    def residuals(self, D, g, pressure):
+        V = np.sqrt(np.linalg.det(g))
+        A = self._hr @ D @ self._hr
+        B = self._hr @ np.linalg.inv(g) @ self._hr
+        return np.array([abs(A[a, b]) / (0.5 * pressure * V * np.sqrt(B[a, a] * B[b, b]))
+                         for a, b in METRIC_INDEX])
+
+    def curvature(self, g, bulk_stiffness):
+        B = self._hr @ np.linalg.inv(g) @ self._hr  # (I + 2ε)⁻¹, ≈ I near the reference
+        return np.array([_entry_weight(a, b) * bulk_stiffness * B[a, a] * B[b, b]
+                         for a, b in METRIC_INDEX])
+
+    def rebase(self, xc):
+        if np.max(np.abs(xc)) <= self.params.rebase_strain:
+            return None
+        self.bind(self.metric(xc))
+        return np.zeros(6)
 
 
 class FixedShapeParams(Parameters):

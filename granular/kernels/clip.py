@@ -195,35 +195,60 @@ def pack_species(packed):
     )
 
 
-def buffer_capacity(n_graph_vertices: int, n_faces_a: int, n_faces_b: int) -> int:
-    """Work-buffer size (graph vertices) for clipping a polyhedron by another's planes."""
-    return int(4 * (n_graph_vertices + 2 * (n_faces_a + n_faces_b)) + 64)
-
-
 # --------------------------------------------------------------------------------------
 # kernels
+#
+# The inner kernels read the per-grain lab-frame tables directly (``rv[g, v, :]``,
+# ``rn[g, f, :]``) with explicit offsets instead of slicing, and are inlined into
+# the pair loop: array views and many-argument calls cost ~0.1 µs each per pair.
 # --------------------------------------------------------------------------------------
-@jit
-def clip_reduce(ax, gvmap, gnbr, gflab, pn, pd, order, nord, cb,
+@jit(inline=True)
+def _link_cap(nbr, flab, onv, nv):
+    """Link new vertices ``onv … nv − 1`` around the cap face (r3d); set their labels."""
+    for vstart in range(onv, nv):
+        vcur = vstart
+        vnext = nbr[vcur, 0]
+        while True:
+            np_ = 0
+            while nbr[vnext, np_] != vcur:
+                np_ += 1
+            vcur = vnext
+            np_ += 1
+            if np_ == 3:
+                np_ = 0
+            vnext = nbr[vcur, np_]
+            if vcur >= onv:
+                break
+        nbr[vstart, 2] = vcur
+        nbr[vcur, 1] = vstart
+        flab[vstart, 0] = flab[vcur, 1]
+
+
+@jit(inline=True)
+def clip_reduce(rv, a, nva, gvmap, gnbr, gflab, g0, ng, rn, b, pd, order, nord, dx, dy, dz,
                 pos, nbr, flab, sd, idx, out):
     """Clip polyhedron A by planes of B and reduce the result in one pass.
 
     Parameters
     ----------
-    ax : (V_A, 3) float64
-        A's vertices in the pair frame (A's centroid at the origin).
-    gvmap, gnbr, gflab : (G,), (G, 3), (G, 3) int64
-        A's degree-3 vertex graph (:func:`pack_polyhedron`).
-    pn, pd : (F_B, 3), (F_B,) float64
-        B's planes in the pair frame (inside ``n·x ≤ d``).
+    rv : (N, Vmax, 3) float64
+        Lab-frame vertices of every grain relative to its centroid; A is grain ``a``.
+    a, nva : int
+        A's grain index and vertex count.
+    gvmap, gnbr, gflab : (ΣG,), (ΣG, 3), (ΣG, 3) int64
+        Species vertex graphs; A's graph is rows ``g0 : g0 + ng`` (indices local).
+    rn : (N, Fmax, 3) float64
+        Lab-frame face normals of every grain; B is grain ``b``.
+    pd : (≥ F_B,) float64
+        B's plane offsets in the pair frame (A's centroid at the origin).
     order : (≥ nord,) int64
-        Indices of the planes to clip by, in order (others are skipped).
-    nord : int
-    cb : (3,) float64
+        B's planes to clip by, in order (others are skipped).
+    dx, dy, dz : float
         B's centroid in the pair frame.
     pos, nbr, flab, sd, idx : work buffers (cap, 3), (cap, 3), (cap, 3), (cap,), (cap, 3)
     out : (13,) float64
-        Written: ``[V, ∂V/∂t_B, Σ_A a_f, ∂V/∂ω_A (about the origin), ∂V/∂ω_B (about cb)]``.
+        Written: ``[V, ∂V/∂t_B (3), Σ_{A faces} a_f (3), ∂V/∂ω_A (about A's
+        centroid, 3), ∂V/∂ω_B (about B's centroid, 3)]``.
 
     Returns
     -------
@@ -234,25 +259,82 @@ def clip_reduce(ax, gvmap, gnbr, gflab, pn, pd, order, nord, cb,
     for q in range(RESULT_SIZE):
         out[q] = 0.0
     cap = pos.shape[0]
-    nv = gvmap.shape[0]
-    if nv > cap:
+    if ng > cap or nva > cap:
         return 1
-    for v in range(nv):
-        o = gvmap[v]
-        pos[v, 0] = ax[o, 0]
-        pos[v, 1] = ax[o, 1]
-        pos[v, 2] = ax[o, 2]
-        nbr[v, 0] = gnbr[v, 0]
-        nbr[v, 1] = gnbr[v, 1]
-        nbr[v, 2] = gnbr[v, 2]
-        flab[v, 0] = gflab[v, 0]
-        flab[v, 1] = gflab[v, 1]
-        flab[v, 2] = gflab[v, 2]
-    for kk in range(nord):
+    if nord == 0:
+        # A lies inside every plane of B: A itself is the intersection
+        for v in range(ng):
+            o = gvmap[g0 + v]
+            pos[v, 0] = rv[a, o, 0]
+            pos[v, 1] = rv[a, o, 1]
+            pos[v, 2] = rv[a, o, 2]
+            nbr[v, 0] = gnbr[g0 + v, 0]
+            nbr[v, 1] = gnbr[g0 + v, 1]
+            nbr[v, 2] = gnbr[g0 + v, 2]
+            flab[v, 0] = gflab[g0 + v, 0]
+            flab[v, 1] = gflab[g0 + v, 1]
+            flab[v, 2] = gflab[g0 + v, 2]
+        nv = ng
+    else:
+        # first (most separating) plane: clip straight from the species graph, copying
+        # only the kept vertices (no copy and compaction of the whole of A)
+        k = order[0]
+        nx = rn[b, k, 0]
+        ny = rn[b, k, 1]
+        nz = rn[b, k, 2]
+        d = pd[k]
+        for v in range(nva):
+            sd[v] = nx * rv[a, v, 0] + ny * rv[a, v, 1] + nz * rv[a, v, 2] - d
+        cnt = 0
+        for g in range(ng):
+            if sd[gvmap[g0 + g]] > 0.0:
+                idx[g, 0] = -1
+            else:
+                idx[g, 0] = cnt
+                cnt += 1
+        if cnt == 0:
+            return 0
+        onv = cnt
+        nv = cnt
+        for g in range(ng):
+            t0 = idx[g, 0]
+            if t0 < 0:
+                continue
+            o = gvmap[g0 + g]
+            sv = sd[o]
+            pos[t0, 0] = rv[a, o, 0]
+            pos[t0, 1] = rv[a, o, 1]
+            pos[t0, 2] = rv[a, o, 2]
+            for p in range(3):
+                u = gnbr[g0 + g, p]
+                lab = gflab[g0 + g, p]
+                flab[t0, p] = lab
+                iu = idx[u, 0]
+                if iu >= 0:
+                    nbr[t0, p] = iu
+                else:
+                    if nv >= cap:
+                        for q in range(RESULT_SIZE):
+                            out[q] = 0.0
+                        return 1
+                    ou = gvmap[g0 + u]
+                    t = sv / (sv - sd[ou])
+                    pos[nv, 0] = rv[a, o, 0] + t * (rv[a, ou, 0] - rv[a, o, 0])
+                    pos[nv, 1] = rv[a, o, 1] + t * (rv[a, ou, 1] - rv[a, o, 1])
+                    pos[nv, 2] = rv[a, o, 2] + t * (rv[a, ou, 2] - rv[a, o, 2])
+                    nbr[nv, 0] = t0
+                    nbr[nv, 1] = -1
+                    nbr[nv, 2] = -1
+                    flab[nv, 1] = lab
+                    flab[nv, 2] = -1 - k
+                    nbr[t0, p] = nv
+                    nv += 1
+        _link_cap(nbr, flab, onv, nv)
+    for kk in range(1, nord):
         k = order[kk]
-        nx = pn[k, 0]
-        ny = pn[k, 1]
-        nz = pn[k, 2]
+        nx = rn[b, k, 0]
+        ny = rn[b, k, 1]
+        nz = rn[b, k, 2]
         d = pd[k]
         nout = 0
         for v in range(nv):
@@ -290,22 +372,8 @@ def clip_reduce(ax, gvmap, gnbr, gflab, pn, pd, order, nord, cb,
                     sd[nv] = 0.0
                     nbr[v, p] = nv
                     nv += 1
-        # link the new vertices around the cap
-        for vstart in range(onv, nv):
-            vcur = vstart
-            vnext = nbr[vcur, 0]
-            while True:
-                np_ = 0
-                while nbr[vnext, np_] != vcur:
-                    np_ += 1
-                vcur = vnext
-                vnext = nbr[vcur, (np_ + 1) % 3]
-                if vcur >= onv:
-                    break
-            nbr[vstart, 2] = vcur
-            nbr[vcur, 1] = vstart
-            flab[vstart, 0] = flab[vcur, 1]
-        # compact: drop the clipped vertices
+        _link_cap(nbr, flab, onv, nv)
+        # compact: drop the clipped vertices and re-index
         cnt = 0
         for v in range(nv):
             if sd[v] > 0.0:
@@ -329,7 +397,7 @@ def clip_reduce(ax, gvmap, gnbr, gflab, pn, pd, order, nord, cb,
             nbr[v, 1] = idx[nbr[v, 1], 0]
             nbr[v, 2] = idx[nbr[v, 2], 0]
 
-    # ---- reduction: walk every face once -------------------------------------------
+    # ---- reduction: walk every face once, about o = first vertex -------------------
     ox = pos[0, 0]
     oy = pos[0, 1]
     oz = pos[0, 2]
@@ -338,10 +406,18 @@ def clip_reduce(ax, gvmap, gnbr, gflab, pn, pd, order, nord, cb,
         idx[v, 1] = 0
         idx[v, 2] = 0
     vol = 0.0
-    sbx = sby = sbz = 0.0
-    sax = say = saz = 0.0
-    max_ = may = maz = 0.0
-    mbx = mby = mbz = 0.0
+    sbx = 0.0
+    sby = 0.0
+    sbz = 0.0
+    sax = 0.0
+    say = 0.0
+    saz = 0.0
+    max_ = 0.0
+    may = 0.0
+    maz = 0.0
+    mbx = 0.0
+    mby = 0.0
+    mbz = 0.0
     for v0 in range(nv):
         for p0 in range(3):
             if idx[v0, p0] != 0:
@@ -356,14 +432,20 @@ def clip_reduce(ax, gvmap, gnbr, gflab, pn, pd, order, nord, cb,
             ax_ = pos[vnext, 0] - ox - x0
             ay_ = pos[vnext, 1] - oy - y0
             az_ = pos[vnext, 2] - oz - z0
-            cx = cy = cz = 0.0
-            mx = my = mz = 0.0
+            cx = 0.0
+            cy = 0.0
+            cz = 0.0
+            mx = 0.0
+            my = 0.0
+            mz = 0.0
             while True:
                 np_ = 0
                 while nbr[vnext, np_] != vcur:
                     np_ += 1
                 vcur = vnext
-                pc = (np_ + 1) % 3
+                pc = np_ + 1
+                if pc == 3:
+                    pc = 0
                 idx[vcur, pc] = 1
                 vnext = nbr[vcur, pc]
                 if vnext == v0:
@@ -386,7 +468,8 @@ def clip_reduce(ax, gvmap, gnbr, gflab, pn, pd, order, nord, cb,
                 ax_ = bx_
                 ay_ = by_
                 az_ = bz_
-            # face sums (about o): area vector c/2; moment x0 × c/2 + m/6; volume x0·c/6
+            # triangle fan from x0: area vector c/2, first moment x0 × c/2 + Σ(a+b)×t/6 (× n
+            # implied by t), volume x0·c/6
             vol += x0 * cx + y0 * cy + z0 * cz
             fx = 0.5 * (y0 * cz - z0 * cy) + mx / 6.0
             fy = 0.5 * (z0 * cx - x0 * cz) + my / 6.0
@@ -412,59 +495,67 @@ def clip_reduce(ax, gvmap, gnbr, gflab, pn, pd, order, nord, cb,
     out[4] = sax
     out[5] = say
     out[6] = saz
-    # moments about A's centroid (origin) and B's centroid: M_c = M_o + (o − c) × S
+    # moments about A's centroid (origin) and about B's centroid: M_c = M_o + (o − c) × S
     out[7] = max_ + (oy * saz - oz * say)
     out[8] = may + (oz * sax - ox * saz)
     out[9] = maz + (ox * say - oy * sax)
-    qx = ox - cb[0]
-    qy = oy - cb[1]
-    qz = oz - cb[2]
+    qx = ox - dx
+    qy = oy - dy
+    qz = oz - dz
     out[10] = mbx + (qy * sbz - qz * sby)
     out[11] = mby + (qz * sbx - qx * sbz)
     out[12] = mbz + (qx * sby - qy * sbx)
     return 0
 
 
-@jit
-def separating_test(ax, an, ad, bx, bn, bd, dvec, pd, key, order):
-    """Face-normal separating-axis test and plane ordering for clipping A by B.
+@jit(inline=True)
+def separating_test(rv, rn, offsets, a, nva, fa0, fa, ra, b, nvb, fb0, fb, rb, dx, dy, dz, pd, key, order):
+    """Face-normal separating-axis test, and the planes of B that cut A, sorted.
 
     Parameters
     ----------
-    ax : (V_A, 3)
-        A's vertices in the pair frame (A's centroid at the origin).
-    an, ad : (F_A, 3), (F_A,)
-        A's planes in the pair frame.
-    bx : (V_B, 3)
-        B's vertices relative to B's centroid (lab orientation).
-    bn, bd : (F_B, 3), (F_B,)
-        B's planes relative to B's centroid (lab orientation).
-    dvec : (3,)
-        B's centroid in the pair frame.
-    pd, key, order : (F_B,) float64, float64, int64 work arrays
-        ``pd`` receives B's plane offsets in the pair frame; ``order`` the
-        planes that cut A, most separating (largest ``min_A(n·x − d)``) first.
+    rv, rn : (N, Vmax, 3), (N, Fmax, 3) float64
+        Lab-frame vertices and normals of every grain, relative to its centroid.
+    offsets : (ΣF,) float64
+        Body-frame plane offsets of all species (invariant under rotation).
+    a, nva, fa0, fa : int
+        Grain A, its vertex count, the first row of its species in ``offsets``
+        and its face count; the same for ``b``.
+    ra, rb : float
+        Bounding radii (circumradii) of A and B.  A plane whose distance from
+        the other grain's centroid exceeds that grain's radius is decided
+        without looping over vertices (the radius is inflated by 1e-12 so the
+        shortcut never decides a case the vertex test would decide otherwise).
+    dx, dy, dz : float
+        ``c_B − c_A`` (the pair frame has A's centroid at the origin).
+    pd, key, order : (≥ F_B,) float64, float64, int64
+        Written: B's plane offsets in the pair frame; the cutting planes'
+        ``min_A (n·x − d)`` and indices, most separating first.
 
     Returns
     -------
     int
         ``-1`` if a face normal of A or B separates the grains (``V = 0``),
-        else the number of planes of B that cut A (planes with every vertex of
-        A inside are skipped: they cannot clip the part of A that remains).
+        else the number of B's planes that cut A (a plane with every vertex of
+        A inside cannot clip what remains of A, and is skipped).
     """
-    fb = bn.shape[0]
-    nva = ax.shape[0]
     nord = 0
+    rra = ra * (1.0 + 1e-12)
+    rrb = rb * (1.0 + 1e-12)
     for k in range(fb):
-        nx = bn[k, 0]
-        ny = bn[k, 1]
-        nz = bn[k, 2]
-        d = bd[k] + nx * dvec[0] + ny * dvec[1] + nz * dvec[2]
+        nx = rn[b, k, 0]
+        ny = rn[b, k, 1]
+        nz = rn[b, k, 2]
+        d = offsets[fb0 + k] + nx * dx + ny * dy + nz * dz
         pd[k] = d
+        if d > rra:
+            continue
+        if d < -rra:
+            return -1
         mn = np.inf
         mx = -np.inf
         for v in range(nva):
-            s = nx * ax[v, 0] + ny * ax[v, 1] + nz * ax[v, 2] - d
+            s = nx * rv[a, v, 0] + ny * rv[a, v, 1] + nz * rv[a, v, 2] - d
             if s < mn:
                 mn = s
             if s > mx:
@@ -472,7 +563,6 @@ def separating_test(ax, an, ad, bx, bn, bd, dvec, pd, key, order):
         if mn > 0.0:
             return -1
         if mx > 0.0:
-            # insertion, largest mn first
             j = nord
             while j > 0 and key[j - 1] < mn:
                 key[j] = key[j - 1]
@@ -481,48 +571,23 @@ def separating_test(ax, an, ad, bx, bn, bd, dvec, pd, key, order):
             key[j] = mn
             order[j] = k
             nord += 1
-    fa = an.shape[0]
-    nvb = bx.shape[0]
     for k in range(fa):
-        nx = an[k, 0]
-        ny = an[k, 1]
-        nz = an[k, 2]
-        d = ad[k] - (nx * dvec[0] + ny * dvec[1] + nz * dvec[2])
+        nx = rn[a, k, 0]
+        ny = rn[a, k, 1]
+        nz = rn[a, k, 2]
+        d = offsets[fa0 + k] - (nx * dx + ny * dy + nz * dz)
+        if d > rrb:
+            continue
+        if d < -rrb:
+            return -1
         mn = np.inf
         for v in range(nvb):
-            s = nx * bx[v, 0] + ny * bx[v, 1] + nz * bx[v, 2] - d
+            s = nx * rv[b, v, 0] + ny * rv[b, v, 1] + nz * rv[b, v, 2] - d
             if s < mn:
                 mn = s
         if mn > 0.0:
             return -1
     return nord
-
-
-@jit
-def pair_overlap(ax, an, ad, gvmap, gnbr, gflab, bx, bn, bd, dvec, out):
-    """Volume and gradients of ``A ∩ B`` for one pair (allocates its own buffers).
-
-    ``ax, an, ad`` and the graph describe A in the pair frame (centroid at the
-    origin, lab orientation); ``bx, bn, bd`` describe B relative to its
-    centroid (lab orientation); ``dvec`` is ``c_B − c_A``.  ``out`` (13,) is
-    written as in :func:`clip_reduce`.  Returns 0, or 1 on buffer overflow.
-    """
-    fb = bn.shape[0]
-    pd = np.empty(fb)
-    key = np.empty(fb)
-    order = np.empty(fb, dtype=np.int64)
-    nord = separating_test(ax, an, ad, bx, bn, bd, dvec, pd, key, order)
-    if nord < 0:
-        for q in range(RESULT_SIZE):
-            out[q] = 0.0
-        return 0
-    cap = 4 * (gvmap.shape[0] + 2 * (an.shape[0] + fb)) + 64
-    pos = np.empty((cap, 3))
-    nbr = np.empty((cap, 3), dtype=np.int64)
-    flab = np.empty((cap, 3), dtype=np.int64)
-    sd = np.empty(cap)
-    idx = np.empty((cap, 3), dtype=np.int64)
-    return clip_reduce(ax, gvmap, gnbr, gflab, bn, pd, order, nord, dvec, pos, nbr, flab, sd, idx, out)
 
 
 @jit
@@ -554,10 +619,83 @@ def rotate_species(voff, verts, foff, normals, species, orientations, rv, rn):
 
 
 @jit
+def _species_max(off):
+    m = 1
+    for s in range(off.shape[0] - 1):
+        m = max(m, off[s + 1] - off[s])
+    return m
+
+
+@jit
+def pair_overlap(voff, verts, foff, normals, offsets, goff, gvmap, gnbr, gflab,
+                 sa, qa, sb, qb, dvec, out):
+    """Volume and gradients of ``A ∩ B`` for one pair (allocates its own buffers).
+
+    Parameters
+    ----------
+    voff … gflab
+        Species tables (:func:`pack_species`).
+    sa, sb : int
+        Species of A and B.
+    qa, qb : (4,) float64
+        Unit quaternions of A and B.
+    dvec : (3,) float64
+        ``c_B − c_A``.
+    out : (13,) float64
+        Written as in :func:`clip_reduce`.
+
+    Returns
+    -------
+    int
+        0, or 1 on buffer overflow.
+    """
+    vmax = _species_max(voff)
+    fmax = _species_max(foff)
+    gmax = _species_max(goff)
+    species = np.empty(2, dtype=np.int64)
+    species[0] = sa
+    species[1] = sb
+    ori = np.empty((2, 4))
+    ori[0] = qa
+    ori[1] = qb
+    rv = np.empty((2, vmax, 3))
+    rn = np.empty((2, fmax, 3))
+    rotate_species(voff, verts, foff, normals, species, ori, rv, rn)
+    pd = np.empty(fmax)
+    key = np.empty(fmax)
+    order = np.empty(fmax, dtype=np.int64)
+    for q in range(RESULT_SIZE):
+        out[q] = 0.0
+    ra = 0.0
+    for v in range(voff[sa], voff[sa + 1]):
+        ra = max(ra, np.sqrt(verts[v, 0] ** 2 + verts[v, 1] ** 2 + verts[v, 2] ** 2))
+    rb = 0.0
+    for v in range(voff[sb], voff[sb + 1]):
+        rb = max(rb, np.sqrt(verts[v, 0] ** 2 + verts[v, 1] ** 2 + verts[v, 2] ** 2))
+    nord = separating_test(rv, rn, offsets, 0, voff[sa + 1] - voff[sa], foff[sa], foff[sa + 1] - foff[sa], ra,
+                           1, voff[sb + 1] - voff[sb], foff[sb], foff[sb + 1] - foff[sb], rb,
+                           dvec[0], dvec[1], dvec[2], pd, key, order)
+    if nord < 0:
+        return 0
+    cap = 4 * (gmax + 4 * fmax) + 64
+    pos = np.empty((cap, 3))
+    nbr = np.empty((cap, 3), dtype=np.int64)
+    flab = np.empty((cap, 3), dtype=np.int64)
+    sd = np.empty(cap)
+    idx = np.empty((cap, 3), dtype=np.int64)
+    return clip_reduce(rv, 0, voff[sa + 1] - voff[sa], gvmap, gnbr, gflab, goff[sa], goff[sa + 1] - goff[sa], rn, 1, pd, order, nord,
+                       dvec[0], dvec[1], dvec[2], pos, nbr, flab, sd, idx, out)
+
+
+@jit
 def overlap_pair_loop(voff, verts, foff, normals, offsets, goff, gvmap, gnbr, gflab,
                       sp_volume, sp_radius, species, positions, orientations, cell,
                       pair_i, pair_j, pair_shift, modulus):
-    """Overlap-volume energy ``Σ 0.25 Y V²/V_p`` and its derivatives over a pair list.
+    """Overlap-volume energy ``U = Σ_k 0.25 Y V_k²/V_p`` and its derivatives over a pair list.
+
+    For each pair: separation ``d = r_j − r_i + h n``; bounding-sphere check on
+    the circumradii; face-normal separating-axis test; clip of grain ``i`` by
+    the planes of grain ``j``; volume and gradients from the clipped faces.
 
     Parameters
     ----------
@@ -565,7 +703,7 @@ def overlap_pair_loop(voff, verts, foff, normals, offsets, goff, gvmap, gnbr, gf
         Species tables (:func:`pack_species`).
     sp_volume, sp_radius : (S,) float64
         Volume and circumradius of each species.  For a pair of species
-        ``a, b``, ``V_p = (V_a + V_b)/2``.
+        ``a, b`` the energy uses ``V_p = (V_a + V_b)/2`` (the mean volume).
     species : (N,) int64
     positions : (N, 3) float64
         Cartesian centroids.
@@ -575,7 +713,7 @@ def overlap_pair_loop(voff, verts, foff, normals, offsets, goff, gvmap, gnbr, gf
         Cell matrix ``h`` (columns are lattice vectors).
     pair_i, pair_j : (M,) int64
     pair_shift : (M, 3) float64
-        Separation ``d = r_j − r_i + h n``.
+        Integer image vectors ``n``.
     modulus : float
         ``Y``.
 
@@ -587,29 +725,24 @@ def overlap_pair_loop(voff, verts, foff, normals, offsets, goff, gvmap, gnbr, gf
     torques : (N, 3)
         ``−∂U/∂θ``, lab-frame rotation vector about each centroid.
     virial : (3, 3)
-        ``Σ_k F_k ⊗ d_k``, ``F_k`` the force on ``j`` from ``i``.
+        ``W = Σ_k F_k ⊗ d_k``, ``F_k`` the force on ``j`` from ``i``.
     n_contacts : int
         Pairs with ``V > 0``.
     force_sum : float
         ``Σ_k |F_k|``.
     pair_volume : (M,)
-        ``V`` of each pair.
+        ``V`` of each pair (0 where they do not overlap).
     pair_force : (M, 3)
         ``F_k`` of each pair.
     n_overflow : int
-        Pairs whose clip overflowed its buffers (0 in every tested case; such a
-        pair contributes nothing).
+        Pairs whose clip overflowed its work buffers (never seen; such a pair
+        contributes nothing, and the caller should raise).
     """
     n = positions.shape[0]
     m = pair_i.shape[0]
-    ns = sp_volume.shape[0]
-    vmax = 1
-    fmax = 1
-    gmax = 1
-    for s in range(ns):
-        vmax = max(vmax, voff[s + 1] - voff[s])
-        fmax = max(fmax, foff[s + 1] - foff[s])
-        gmax = max(gmax, goff[s + 1] - goff[s])
+    vmax = _species_max(voff)
+    fmax = _species_max(foff)
+    gmax = _species_max(goff)
     rv = np.empty((n, vmax, 3))
     rn = np.empty((n, fmax, 3))
     rotate_species(voff, verts, foff, normals, species, orientations, rv, rn)
@@ -620,11 +753,9 @@ def overlap_pair_loop(voff, verts, foff, normals, offsets, goff, gvmap, gnbr, gf
     sd = np.empty(cap)
     idx = np.empty((cap, 3), dtype=np.int64)
     pdb = np.empty(fmax)
-    pda = np.empty(fmax)
     key = np.empty(fmax)
     order = np.empty(fmax, dtype=np.int64)
     res = np.zeros(RESULT_SIZE)
-    dvec = np.empty(3)
 
     forces = np.zeros((n, 3))
     torques = np.zeros((n, 3))
@@ -643,33 +774,20 @@ def overlap_pair_loop(voff, verts, foff, normals, offsets, goff, gvmap, gnbr, gf
         n0 = pair_shift[k, 0]
         n1 = pair_shift[k, 1]
         n2 = pair_shift[k, 2]
-        dx = positions[j, 0] - positions[i, 0] + cell[0, 0] * n0 + cell[0, 1] * n1 + cell[0, 2] * n2
-        dy = positions[j, 1] - positions[i, 1] + cell[1, 0] * n0 + cell[1, 1] * n1 + cell[1, 2] * n2
-        dz = positions[j, 2] - positions[i, 2] + cell[2, 0] * n0 + cell[2, 1] * n1 + cell[2, 2] * n2
+        dx = positions[j, 0] - positions[i, 0] + (cell[0, 0] * n0 + cell[0, 1] * n1 + cell[0, 2] * n2)
+        dy = positions[j, 1] - positions[i, 1] + (cell[1, 0] * n0 + cell[1, 1] * n1 + cell[1, 2] * n2)
+        dz = positions[j, 2] - positions[i, 2] + (cell[2, 0] * n0 + cell[2, 1] * n1 + cell[2, 2] * n2)
         rr = sp_radius[si] + sp_radius[sj]
         if dx * dx + dy * dy + dz * dz >= rr * rr:
             continue
-        dvec[0] = dx
-        dvec[1] = dy
-        dvec[2] = dz
-        nva = voff[si + 1] - voff[si]
-        nvb = voff[sj + 1] - voff[sj]
-        fa0 = foff[si]
-        fa = foff[si + 1] - fa0
-        fb0 = foff[sj]
-        fb = foff[sj + 1] - fb0
-        ax = rv[i, :nva]
-        an = rn[i, :fa]
-        bx = rv[j, :nvb]
-        bn = rn[j, :fb]
-        nord = separating_test(ax, an, offsets[fa0:fa0 + fa], bx, bn, offsets[fb0:fb0 + fb], dvec,
-                               pdb, key, order)
+        nord = separating_test(rv, rn, offsets, i, voff[si + 1] - voff[si], foff[si], foff[si + 1] - foff[si],
+                               sp_radius[si], j, voff[sj + 1] - voff[sj], foff[sj], foff[sj + 1] - foff[sj],
+                               sp_radius[sj],
+                               dx, dy, dz, pdb, key, order)
         if nord < 0:
             continue
-        g0 = goff[si]
-        g1 = goff[si + 1]
-        st = clip_reduce(ax, gvmap[g0:g1], gnbr[g0:g1], gflab[g0:g1], bn, pdb, order, nord, dvec,
-                         pos, nbr, flab, sd, idx, res)
+        st = clip_reduce(rv, i, voff[si + 1] - voff[si], gvmap, gnbr, gflab, goff[si], goff[si + 1] - goff[si], rn, j, pdb, order, nord,
+                         dx, dy, dz, pos, nbr, flab, sd, idx, res)
         if st != 0:
             nover += 1
             continue
@@ -679,7 +797,7 @@ def overlap_pair_loop(voff, verts, foff, normals, offsets, goff, gvmap, gnbr, gf
         vp = 0.5 * (sp_volume[si] + sp_volume[sj])
         energy += 0.25 * modulus * vol * vol / vp
         c = 0.5 * modulus * vol / vp
-        # force on B (j) = −c ∂V/∂t_B; on A (i) the opposite
+        # force on B (= j) is −c ∂V/∂t_B; on A (= i) the opposite
         fx = -c * res[1]
         fy = -c * res[2]
         fz = -c * res[3]

@@ -7,16 +7,19 @@ from .._numba import jit
 
 
 @jit
-def harmonic_pairs(positions, diameters, cell, pair_i, pair_j, pair_shift, epsilon, forces, virial):
+def harmonic_pairs(positions, diameters, cell, pair_i, pair_j, pair_shift, epsilon, forces, virial,
+                   stiffness):
     """Energy of ``E = (ε/2)(1 - r/σ_ij)²`` (``r < σ_ij``) over candidate pairs.
 
     Accumulates into ``forces`` (N, 3) (``-∂U/∂r``) and ``virial`` (3, 3)
-    (``Σ F_k ⊗ l_k``, force on ``j``).  Returns ``(energy, n_contacts,
-    Σ|F_k|)``.  ``σ_ij = (d_i + d_j)/2``.
+    (``Σ F_k ⊗ l_k``, force on ``j``) and ``stiffness`` (N,) (``Σ ε/σ_ij²``
+    over each grain's contacts).  Returns ``(energy, n_contacts, Σ|F_k|,
+    Σ_k (ε/σ²) r²)``.  ``σ_ij = (d_i + d_j)/2``.
     """
     energy = 0.0
     n_contacts = 0
     fsum = 0.0
+    bulk = 0.0
     for k in range(pair_i.shape[0]):
         i = pair_i[k]
         j = pair_j[k]
@@ -36,6 +39,10 @@ def harmonic_pairs(positions, diameters, cell, pair_i, pair_j, pair_shift, epsil
         n_contacts += 1
         fmag = epsilon * ov / sig  # -dE/dr, repulsive
         fsum += fmag
+        kc = epsilon / (sig * sig)
+        stiffness[i] += kc
+        stiffness[j] += kc
+        bulk += kc * r2
         if r > 0.0:
             fx = fmag * dx / r
             fy = fmag * dy / r
@@ -59,7 +66,7 @@ def harmonic_pairs(positions, diameters, cell, pair_i, pair_j, pair_shift, epsil
         virial[2, 0] += fz * dx
         virial[2, 1] += fz * dy
         virial[2, 2] += fz * dz
-    return energy, n_contacts, fsum
+    return energy, n_contacts, fsum, bulk
 
 
 @jit

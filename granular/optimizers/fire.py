@@ -71,8 +71,10 @@ class FIRE(Optimizer):
     The displacement of a step (half step back included), taken from the
     last evaluated point, is capped by ``problem.max_step``; when capped, the
     velocity is scaled by the same factor.  A trial point with a non-finite
-    value or gradient is rejected: ``x`` stays, ``v ← 0``, ``Δt`` halves
-    (below ``Δt_min`` if need be), ``α ← α_start``.  As in the paper, the
+    value or gradient is rejected: ``x`` stays, ``v ← 0``, ``Δt ← f_dec·Δt``
+    (below ``Δt_min`` if need be), ``α ← α_start``; the next step then sees
+    ``P = 0`` and follows the ``P ≤ 0`` branch.  Rejected steps are not
+    iterations (no check, no callback) but count as evaluations.  As in the paper, the
     force after a half step back is not recomputed.
 
     ``c`` (``auto_scale``): one probe evaluation at the start measures the
@@ -162,8 +164,8 @@ class FIRE(Optimizer):
             if back is not None:
                 dx += back
             amax = float(problem.max_step(x, dx))
-            if amax < 1.0:
-                if not amax > 0.0:
+            if not amax >= 1.0:
+                if not amax > 0.0:  # zero or NaN
                     message = f"problem.max_step returned {amax}: no admissible step"
                     break
                 dx *= amax

@@ -29,7 +29,7 @@ from typing import Callable
 import numpy as np
 from pydantic import Field, model_validator
 
-from .base import Check, IterationInfo, OptimizeResult, Optimizer, OptimizerParams, Problem
+from .base import IterationInfo, OptimizeResult, Optimizer, OptimizerParams, Problem
 
 _EPS = float(np.finfo(np.float64).eps)
 

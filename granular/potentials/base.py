@@ -30,6 +30,11 @@ class Evaluation:
         Number of interacting (overlapping) pairs.
     contact_force_sum : float
         Sum of ``|F_k|`` over contacts (for the mean contact force).
+    grain_stiffness : ndarray, shape (N,) or None
+        Sum over each grain's contacts of the contact's normal stiffness
+        (energy/length²), for the diagonal preconditioner; ``None`` if unknown.
+    bulk_stiffness : float or None
+        ``Σ_k k_k |l_k|²`` over contacts (energy), for the cell's preconditioner.
     """
 
     energy: float
@@ -38,6 +43,8 @@ class Evaluation:
     virial: np.ndarray
     n_contacts: int
     contact_force_sum: float
+    grain_stiffness: np.ndarray | None = None
+    bulk_stiffness: float | None = None
 
 
 @dataclass

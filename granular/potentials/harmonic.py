@@ -44,9 +44,10 @@ class HarmonicSpheres(Potential):
         n = positions.shape[0]
         forces = np.zeros((n, 3))
         virial = np.zeros((3, 3))
-        e, nc, fsum = harmonic_pairs(positions, self._diameters, cell, pair_i, pair_j, pair_shift,
-                                     self.params.epsilon, forces, virial)
-        return Evaluation(float(e), forces, None, virial, int(nc), float(fsum))
+        stiffness = np.zeros(n)
+        e, nc, fsum, bulk = harmonic_pairs(positions, self._diameters, cell, pair_i, pair_j, pair_shift,
+                                           self.params.epsilon, forces, virial, stiffness)
+        return Evaluation(float(e), forces, None, virial, int(nc), float(fsum), stiffness, float(bulk))
 
     def contacts(self, positions, orientations, cell, pair_i, pair_j, pair_shift) -> Contacts:
         from ..kernels.spheres import harmonic_contacts

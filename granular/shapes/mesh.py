@@ -68,7 +68,8 @@ class MeshPolyhedron(ConvexPolyhedron):
             raise ValueError(f"mesh file {path!r} is not watertight (the surface has holes or "
                              f"non-manifold edges)")
         extent = float(np.max(mesh.extents))
-        volume = abs(float(mesh.volume))
+        with np.errstate(invalid="ignore", divide="ignore"):   # trimesh divides by a zero volume
+            volume = abs(float(mesh.volume))
         if not np.isfinite(volume) or volume <= 1e-9 * extent ** 3:
             raise ValueError(f"mesh file {path!r} encloses zero volume")
         hull_volume = float(mesh.convex_hull.volume)

@@ -21,7 +21,9 @@ the rest (hull, faces, centring, scaling, mass properties)::
 
 A subclass that overrides ``_raw_vertices`` and declares no ``Params`` gets
 :class:`SolidParams` (a single ``volume`` parameter) automatically; register it
-under the ``granular.shapes`` entry-point group to make it available by name.
+under the ``granular.shapes`` entry-point group to make it available by name
+(the registry sets ``kind`` to the entry-point name; a subclass never inherits
+its parent's ``kind``).
 """
 from __future__ import annotations
 
@@ -153,73 +155,74 @@ def _hull_faces(points: np.ndarray, rel_tol: float) -> tuple[np.ndarray, list[np
     tri = P[simplices]                                       # (T, 3, 3)
     areas = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)
 
-    # 1. Group hull triangles into planes, largest triangles seeding first
-    #    (degenerate slivers are absorbed by the planes they touch).
+    # 1. Group hull triangles into faces: flood fill over adjacent triangles
+    #    whose vertices lie within ``tol`` of the seed's plane, largest
+    #    triangles seeding first (degenerate slivers join a face they touch).
     label = np.full(len(simplices), -1)
-    seeds: list[int] = []
+    neighbors = hull.neighbors
+    n_faces = 0
     for t in np.argsort(-areas, kind="stable"):
         if label[t] >= 0:
             continue
         n, d = normals[t], offsets[t]
-        dist = np.abs(tri @ n - d).max(axis=1)
-        label[(label < 0) & (dist <= tol) & (normals @ n > 0.0)] = len(seeds)
-        seeds.append(int(t))
+        label[t] = n_faces
+        stack = [int(t)]
+        while stack:
+            for w in neighbors[stack.pop()]:
+                if label[w] < 0 and normals[w] @ n > 0.0 and np.abs(tri[w] @ n - d).max() <= tol:
+                    label[w] = n_faces
+                    stack.append(int(w))
+        n_faces += 1
 
-    # 2. Refit each plane (least squares over its triangles' vertices).
-    plane_n = np.empty((len(seeds), 3))
-    plane_d = np.empty(len(seeds))
-    for k, t in enumerate(seeds):
-        members = np.unique(simplices[label == k])
-        x = P[members]
-        c = x.mean(axis=0)
-        if len(members) > 3:
-            n = np.linalg.svd(x - c)[2][-1]
-            n = n if n @ normals[t] > 0 else -n
-        else:
-            n = normals[t]
-        plane_n[k], plane_d[k] = n, n @ c
+    # 2. Face boundaries from the topology (so neighbouring faces always agree):
+    #    directed edges of the outward-oriented triangles whose twin lies in
+    #    another face.  Corners are the vertices touching >= 3 faces; vertices
+    #    inside a face (1) or inside an edge (2) are dropped.
+    oriented = simplices.copy()
+    flip = np.einsum("ij,ij->i", np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), normals) < 0
+    oriented[flip] = oriented[flip][:, [0, 2, 1]]
+    edge_face = {}
+    for t, (i, j, k) in enumerate(oriented.tolist()):
+        f = int(label[t])
+        edge_face[(i, j)] = edge_face[(j, k)] = edge_face[(k, i)] = f
+    incident: dict[int, set] = {}
+    for t, tri_v in enumerate(oriented.tolist()):
+        for v in tri_v:
+            incident.setdefault(v, set()).add(int(label[t]))
+    corner = {v for v, fs in incident.items() if len(fs) >= 3}
+    successor: list[dict] = [{} for _ in range(n_faces)]
+    for (i, j), f in edge_face.items():
+        if edge_face.get((j, i), f) != f:
+            if i in successor[f]:
+                raise ValueError("could not build a closed convex surface: a face touches itself "
+                                 "(nearly degenerate input: features below the merging tolerance?)")
+            successor[f][i] = j
+    loops = []
+    for f in range(n_faces):
+        succ = successor[f]
+        if not succ:
+            raise ValueError("could not build a closed convex surface: a face has no boundary")
+        start = min(succ)
+        loop, v = [start], succ[start]
+        while v != start and len(loop) <= len(succ):
+            loop.append(v)
+            v = succ[v]
+        if len(loop) != len(succ):
+            raise ValueError("could not build a closed convex surface: a face boundary is not a single loop "
+                             "(nearly degenerate input: features below the merging tolerance?)")
+        ring = [v for v in loop if v in corner]
+        if len(ring) >= 3:
+            loops.append(ring)
 
-    # 3. Incidence (vertex on plane) and the true vertices: points on at least
-    #    three planes whose normals span space (edge- and face-interior points
-    #    lie on one or two).
-    hv = np.unique(simplices)
-    on = np.abs(P[hv] @ plane_n.T - plane_d) <= tol        # (H, F)
-    row = {int(v): i for i, v in enumerate(hv)}
-    for t, k in enumerate(label):
-        for v in simplices[t]:
-            on[row[int(v)], k] = True
-    alive_f = np.ones(len(seeds), dtype=bool)
-    while True:
-        alive_v = np.zeros(len(hv), dtype=bool)
-        for i in range(len(hv)):
-            ks = np.flatnonzero(on[i] & alive_f)
-            if len(ks) >= 3 and np.linalg.svd(plane_n[ks], compute_uv=False)[2] > 1e-9:
-                alive_v[i] = True
-        counts = (on & alive_v[:, None]).sum(axis=0)
-        new_f = alive_f & (counts >= 3)
-        if np.array_equal(new_f, alive_f):
-            break
-        alive_f = new_f
-
-    # 4. Renumber vertices in input order and order each face counter-clockwise.
-    orig = keep[hv[alive_v]]
-    order = np.argsort(orig, kind="stable")
-    new_index = np.full(len(hv), -1)
-    new_index[np.flatnonzero(alive_v)[order]] = np.arange(len(order))
-    vertices = pts[orig[order]]
+    # 3. Renumber the corners in input order; each face starts at its smallest index.
+    used = np.array(sorted(corner, key=lambda v: keep[v]), dtype=np.int64)
+    new_index = np.full(len(P), -1, dtype=np.int64)
+    new_index[used] = np.arange(len(used))
+    vertices = pts[keep[used]]
     faces: list[np.ndarray] = []
-    for k in np.flatnonzero(alive_f):
-        rows = np.flatnonzero(on[:, k] & alive_v)
-        x = P[hv[rows]]
-        n = plane_n[k]
-        u = x[0] - x.mean(axis=0)
-        u -= (u @ n) * n
-        u /= np.linalg.norm(u)
-        w = np.cross(n, u)
-        rel = x - x.mean(axis=0)
-        ring = new_index[rows[np.argsort(np.arctan2(rel @ w, rel @ u), kind="stable")]]
-        start = int(np.argmin(ring))
-        faces.append(np.roll(ring, -start).astype(np.int64))
+    for ring in loops:
+        r = new_index[np.array(ring)]
+        faces.append(np.roll(r, -int(np.argmin(r))).astype(np.int64))
 
     # 5. A closed, oriented 2-manifold of genus 0, or refuse.
     directed = [(int(f[i]), int(f[(i + 1) % len(f)])) for f in faces for i in range(len(f))]
@@ -318,6 +321,10 @@ class ConvexPolyhedron(Shape):
 
     def __init_subclass__(cls, **kwargs: Any) -> None:
         super().__init_subclass__(**kwargs)
+        # A subclass is not its parent's spec name: it gets its kind from its
+        # entry point (the registry sets it) or from its own ``kind``.
+        if "kind" not in cls.__dict__:
+            cls.kind = ""
         # A fixed shape (overrides _raw_vertices, declares no Params) has only a volume.
         if "_raw_vertices" in cls.__dict__ and "Params" not in cls.__dict__ and cls.Params is PolyhedronParams:
             cls.Params = SolidParams
