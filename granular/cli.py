@@ -55,7 +55,9 @@ def cmd_run(args) -> int:
     if args.resume:
         out = args.resume
         data = read_run(out)
-        spec = RunSpec.from_data(json.loads(data["spec"]), source=f"{out} (stored spec)")
+        stored = data.get("spec")
+        stored = json.loads(stored) if isinstance(stored, str) else stored
+        spec = RunSpec.from_data(stored, source=f"{out} (stored spec)")
         if args.spec is not None:
             given = RunSpec.from_file(args.spec)
             if given.model_dump() != spec.model_dump():

@@ -67,6 +67,10 @@ class IterationInfo:
     value: float
     gradient: np.ndarray
     check: Check
+    #: Returns the optimizer's internal state (a dict of arrays and numbers)
+    #: such that ``minimize(..., resume=snapshot())`` continues bit-for-bit;
+    #: ``None`` for optimizers that cannot resume exactly.
+    snapshot: Callable[[], dict] | None = None
 
 
 @dataclass
@@ -95,10 +99,14 @@ class Optimizer(Plugin, ABC):
     @abstractmethod
     def minimize(self, problem: Problem, x0: np.ndarray,
                  callback: Callable[[IterationInfo], bool | None] | None = None,
-                 max_iterations: int | None = None) -> OptimizeResult:
+                 max_iterations: int | None = None, resume: dict | None = None) -> OptimizeResult:
         """Minimize ``problem`` from ``x0``.
 
         ``callback(info)`` runs after each iteration; returning ``True`` stops
         the run (``converged`` is then False unless the check says so).
-        ``max_iterations`` overrides the parameter of the same name.
+        ``max_iterations`` overrides the parameter of the same name (a total,
+        counting resumed iterations).  ``resume`` is a dict returned by
+        ``info.snapshot()``: the optimizer continues from that state (``x0``
+        must be the snapshot's point).  Optimizers that cannot resume exactly
+        restart from ``x0`` and say so in their docstring.
         """

@@ -92,7 +92,7 @@ class FIRE(Optimizer):
 
     def minimize(self, problem: Problem, x0: np.ndarray,
                  callback: Callable[[IterationInfo], bool | None] | None = None,
-                 max_iterations: int | None = None) -> OptimizeResult:
+                 max_iterations: int | None = None, resume: dict | None = None) -> OptimizeResult:
         p = self.params
         maxit = p.max_iterations if max_iterations is None else int(max_iterations)
         x = np.array(x0, dtype=np.float64, copy=True)
@@ -103,12 +103,12 @@ class FIRE(Optimizer):
         if not finite:
             return OptimizeResult(x, f, g, 0, nev, False, "non-finite value or gradient at x0")
         chk = problem.check(x)
-        if chk.converged:
+        if chk.converged and resume is None:
             return OptimizeResult(x, f, g, 0, nev, True, "converged at x0", chk)
 
         D = _preconditioner(problem, x, p.precondition)
         scale = 1.0 / float(D.max())
-        if p.auto_scale:
+        if p.auto_scale and resume is None:
             kappa, k = self._probe(problem, x, g, D)
             nev += k
             if kappa > 0.0:
@@ -126,6 +126,22 @@ class FIRE(Optimizer):
         it = 0
         steps = 0  # FIRE steps, rejected ones included (for the initial delay)
         message = "maximum number of iterations reached"
+        if resume is not None:
+            if resume["v"].shape != x.shape:
+                raise ValueError("resume state does not match this problem")
+            v = np.array(resume["v"], dtype=np.float64)
+            Minv = np.array(resume["Minv"], dtype=np.float64)
+            scale = float(resume["scale"])
+            dt, alpha = float(resume["dt"]), float(resume["alpha"])
+            n_pos, n_neg, nonfinite = int(resume["n_pos"]), int(resume["n_neg"]), int(resume["nonfinite"])
+            since_D, it, steps, nev = (int(resume["since_D"]), int(resume["iteration"]),
+                                       int(resume["steps"]), int(resume["evaluations"]))
+
+        def snapshot() -> dict:
+            return {"v": v.copy(), "Minv": Minv.copy(), "scale": scale, "dt": dt, "alpha": alpha,
+                    "n_pos": n_pos, "n_neg": n_neg, "nonfinite": nonfinite, "since_D": since_D,
+                    "iteration": it, "steps": steps, "evaluations": nev}
+
         while it < maxit:
             steps += 1
             F = -g
@@ -203,7 +219,7 @@ class FIRE(Optimizer):
             chk = problem.check(x)
             stop = False
             if callback is not None:
-                stop = bool(callback(IterationInfo(it, nev, x.copy(), f, g.copy(), chk)))
+                stop = bool(callback(IterationInfo(it, nev, x.copy(), f, g.copy(), chk, snapshot)))
             if chk.converged:
                 return OptimizeResult(x, f, g, it, nev, True, "converged", chk)
             if stop:

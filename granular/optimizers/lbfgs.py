@@ -165,7 +165,7 @@ class LBFGS(Optimizer):
 
     def minimize(self, problem: Problem, x0: np.ndarray,
                  callback: Callable[[IterationInfo], bool | None] | None = None,
-                 max_iterations: int | None = None) -> OptimizeResult:
+                 max_iterations: int | None = None, resume: dict | None = None) -> OptimizeResult:
         p = self.params
         maxit = p.max_iterations if max_iterations is None else int(max_iterations)
         x = np.array(x0, dtype=np.float64, copy=True)
@@ -177,7 +177,7 @@ class LBFGS(Optimizer):
         if not finite:
             return OptimizeResult(x, f, g, 0, nev, False, "non-finite value or gradient at x0")
         chk = problem.check(x)
-        if chk.converged:
+        if chk.converged and resume is None:
             return OptimizeResult(x, f, g, 0, nev, True, "converged at x0", chk)
 
         mem = _Memory(p.memory, n)
@@ -188,6 +188,26 @@ class LBFGS(Optimizer):
         D = None
         since_D = 0
         message = "maximum number of iterations reached"
+        if resume is not None:
+            if int(resume["n"]) != n or int(resume["memory"]) != p.memory:
+                raise ValueError("resume state does not match this problem or memory size")
+            mem.S[:] = resume["S"]
+            mem.Y[:] = resume["Y"]
+            mem.rho[:] = resume["rho"]
+            mem.count, mem.head = int(resume["count"]), int(resume["head"])
+            gamma, alpha_scale = float(resume["gamma"]), float(resume["alpha_scale"])
+            failures, it, nev = int(resume["failures"]), int(resume["iteration"]), int(resume["evaluations"])
+            since_D = int(resume["since_D"])
+            D = np.array(resume["D"], dtype=np.float64) if "D" in resume else None
+
+        def snapshot() -> dict:
+            snap = {"n": n, "memory": p.memory, "S": mem.S.copy(), "Y": mem.Y.copy(),
+                    "rho": mem.rho.copy(), "count": mem.count, "head": mem.head, "gamma": gamma,
+                    "alpha_scale": alpha_scale, "failures": failures, "iteration": it,
+                    "evaluations": nev, "since_D": since_D}
+            if D is not None:
+                snap["D"] = D.copy()
+            return snap
 
         while it < maxit:
             if D is None or since_D >= p.precondition_every:
@@ -260,7 +280,7 @@ class LBFGS(Optimizer):
             chk = problem.check(x)
             stop = False
             if callback is not None:
-                stop = bool(callback(IterationInfo(it, nev, x.copy(), f, g.copy(), chk)))
+                stop = bool(callback(IterationInfo(it, nev, x.copy(), f, g.copy(), chk, snapshot)))
             if chk.converged:
                 return OptimizeResult(x, f, g, it, nev, True, "converged", chk)
             if stop:

@@ -57,7 +57,8 @@ class ScipyLBFGSB(Optimizer):
 
     def minimize(self, problem: Problem, x0: np.ndarray,
                  callback: Callable[[IterationInfo], bool | None] | None = None,
-                 max_iterations: int | None = None) -> OptimizeResult:
+                 max_iterations: int | None = None, resume: dict | None = None) -> OptimizeResult:
+        # scipy's internal state cannot be restored: a resumed run restarts from x0.
         p = self.params
         maxit = p.max_iterations if max_iterations is None else int(max_iterations)
         x = np.array(x0, dtype=np.float64, copy=True)

@@ -1,0 +1,1 @@
+"""broadphase role."""
