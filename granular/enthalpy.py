@@ -152,7 +152,15 @@ class EnthalpyProblem:
         s = x[self.sl_pos].reshape(self.n, 3)
         omega = x[self.sl_rot].reshape(self.n_rot, 3)
         g = self.cell.metric(x[self.sl_cell])
-        return s, omega, g, symmetric_sqrt(g)
+        return s, omega, g, self._geometry(g)[0]
+
+    def _geometry(self, g):
+        from .kernels.cell3 import geometry
+
+        geo = geometry(np.ascontiguousarray(g))
+        if geo[3] <= 0:
+            raise FloatingPointError(f"cell metric is not positive definite: {g.tolist()}")
+        return geo
 
     def orientations(self, omega: np.ndarray) -> np.ndarray | None:
         if not self.n_rot:
@@ -170,16 +178,19 @@ class EnthalpyProblem:
 
     # -- the Problem protocol ---------------------------------------------
     def _evaluate(self, x: np.ndarray):
-        if self._last is not None and self._last["x"] is not None and np.array_equal(self._last["x"], x):
-            return self._last
-        s, omega, g, h = self.unpack(x)
-        s = np.ascontiguousarray(s)
+        last = self._last
+        if last is not None and np.array_equal(last["x"], x):
+            return last
+        from .kernels.cell3 import metric_derivative
+
+        s = np.ascontiguousarray(x[self.sl_pos].reshape(self.n, 3))
+        omega = x[self.sl_rot].reshape(self.n_rot, 3)
+        g = self.cell.metric(x[self.sl_cell])
+        h, hinv, ginv, V, lam, Q = self._geometry(g)
         q = self.orientations(omega)
         pairs = self.verlet.update(s, h)
         r = s @ h.T
         ev = self.potential.evaluate(r, q, h, pairs.i, pairs.j, pairs.shift)
-        V = float(np.sqrt(np.linalg.det(g)))
-        ginv = np.linalg.inv(g)
         H = ev.energy + self.pressure * V + float(np.sum(self.T * g))
         grad = np.empty(self.size)
         grad[self.sl_pos] = (-(ev.forces @ h)).ravel()
@@ -188,10 +199,10 @@ class EnthalpyProblem:
 
             grad[self.sl_rot] = rotvec_gradient(np.ascontiguousarray(omega),
                                                 np.ascontiguousarray(-ev.torques[self.oriented_index])).ravel()
-        D = metric_derivative_internal(h, ev.virial) + 0.5 * self.pressure * V * ginv + self.T
+        D = metric_derivative(lam, Q, hinv, np.ascontiguousarray(ev.virial), self.pressure, V, ginv, self.T)
         grad[self.sl_cell] = self.cell.gradient(D)
         self.evaluations += 1
-        self._last = dict(x=x.copy(), value=H, gradient=grad, ev=ev, D=D, g=g, h=h, V=V)
+        self._last = dict(x=x.copy(), value=H, gradient=grad, ev=ev, D=D, g=g, h=h, hinv=hinv, V=V)
         return self._last
 
     def value_and_gradient(self, x: np.ndarray):
@@ -231,22 +242,21 @@ class EnthalpyProblem:
         return P
 
     def max_step(self, x: np.ndarray, direction: np.ndarray) -> float:
-        s, omega, g, h = self.unpack(x)
+        from .kernels.cell3 import max_displacement, max_row_norm
+
+        e = self._evaluate(x)
+        h, hinv = e["h"], e["hinv"]
         alpha = np.inf
-        ds = direction[self.sl_pos].reshape(self.n, 3)
         if self.n:
-            disp = ds @ h.T
-            dmax = float(np.sqrt(np.max(np.einsum("ij,ij->i", disp, disp))))
+            dmax = max_displacement(np.ascontiguousarray(direction[self.sl_pos].reshape(self.n, 3)), h)
             if dmax > 0:
                 alpha = min(alpha, self.limits.displacement * self._min_radius / dmax)
         if self.n_rot:
-            dw = direction[self.sl_rot].reshape(self.n_rot, 3)
-            wmax = float(np.sqrt(np.max(np.einsum("ij,ij->i", dw, dw))))
+            wmax = max_row_norm(np.ascontiguousarray(direction[self.sl_rot].reshape(self.n_rot, 3)))
             if wmax > 0:
                 alpha = min(alpha, self.limits.rotation / wmax)
         if self.cell.n_variables:
             dg = self.cell.direction(direction[self.sl_cell])
-            hinv = np.linalg.inv(h)
             e = 0.5 * hinv @ dg @ hinv
             emax = float(np.max(np.abs(np.linalg.eigvalsh(0.5 * (e + e.T)))))
             if emax > 0:
@@ -300,6 +310,8 @@ class EnthalpyProblem:
 
     def residuals(self, x: np.ndarray) -> dict:
         """Dimensionless residuals and state figures at ``x``."""
+        from .kernels.cell3 import max_row_norm
+
         e = self._evaluate(x)
         ev, V, h = e["ev"], e["V"], e["h"]
         sigma = ev.virial / V
@@ -307,13 +319,11 @@ class EnthalpyProblem:
         sym = 0.5 * (sigma + sigma.T)
         lam = np.linalg.eigvalsh(sym)
         fc = ev.contact_force_sum / ev.n_contacts if ev.n_contacts else 0.0
-        fnorm = np.sqrt(np.einsum("ij,ij->i", ev.forces, ev.forces))
-        fmax = float(fnorm.max()) if self.n else 0.0
+        fmax = float(max_row_norm(ev.forces))
         force_res = fmax / fc if fc > 0 else (0.0 if fmax == 0 else np.inf)
         torque_res = 0.0
         if self.n_rot and ev.torques is not None:
-            t = ev.torques[self.oriented_index]
-            tmax = float(np.sqrt(np.max(np.einsum("ij,ij->i", t, t))))
+            tmax = float(max_row_norm(np.ascontiguousarray(ev.torques[self.oriented_index])))
             torque_res = tmax / (fc * self._mean_radius) if fc > 0 else (0.0 if tmax == 0 else np.inf)
         cres = self.cell.residuals(e["D"], e["g"], self.pressure)
         stress_res = float(cres.max()) if len(cres) else 0.0

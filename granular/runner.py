@@ -79,14 +79,14 @@ def execute(sim, out=None, progress=False, resume=False) -> RunResult:
     conv = spec.convergence
     last_write = [time.perf_counter()]
 
-    def save(complete, state_now, ck=None, summary=None):
+    def save(complete, state_now, ck=None, summary=None, analysis=None):
         if out is None:
             return
         summ = summary or _partial_summary(sim, done, totals, t_start)
         hdf5.write_run(out, spec_json=spec.model_dump_json(), state=state_now,
                        history={c: np.asarray(v) for c, v in history.items()},
                        summary=summ, provenance=provenance, stages=done, complete=complete,
-                       checkpoint=ck)
+                       checkpoint=ck, analysis=analysis)
         last_write[0] = time.perf_counter()
 
     try:
@@ -156,9 +156,21 @@ def execute(sim, out=None, progress=False, resume=False) -> RunResult:
             display.close()
     summary = _partial_summary(sim, done, totals, t_start)
     summary.update(sim.protocol.summarize(done))
-    save(True, state, None, summary)
+    analysis = run_analyses(sim, state, stages[-1]) if sim.analyses else None
+    save(True, state, None, summary, analysis)
     hist = {c: np.asarray(v) for c, v in history.items()}
-    return RunResult(state.wrapped(), hist, summary, done, spec)
+    result = RunResult(state.wrapped(), hist, summary, done, spec)
+    result.analysis = analysis or {}
+    return result
+
+
+def run_analyses(sim, state, stage) -> dict:
+    """Run the spec's analyses on ``state``; results by analysis kind."""
+    from .analyses.base import AnalysisInput
+
+    sim.potential.prepare(state.shapes, state.species)
+    data = AnalysisInput(state, sim.potential, stage.pressure, np.asarray(stage.deviatoric))
+    return {a.kind: a.compute(data) for a in sim.analyses}
 
 
 def _partial_summary(sim, done, totals, t_start) -> dict:

@@ -42,6 +42,7 @@ class RunResult:
     summary: dict
     stages: list
     spec: RunSpec
+    analysis: dict = field(default_factory=dict)
 
 
 @dataclass

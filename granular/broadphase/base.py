@@ -119,10 +119,10 @@ class VerletList:
     def _still_valid(self, fractional: np.ndarray, cell: np.ndarray) -> bool:
         if fractional.shape != self._s0.shape:
             return False
-        stretch = np.linalg.svd(cell @ self._h0inv, compute_uv=False)[-1]
-        disp = (fractional - self._s0) @ cell.T
-        dmax = float(np.sqrt(np.max(np.einsum("ij,ij->i", disp, disp)))) if len(disp) else 0.0
-        return stretch * (self.reach + self.margin) - 2.0 * dmax >= self.reach
+        from ..kernels.cell3 import verlet_still_valid
+
+        return bool(verlet_still_valid(np.ascontiguousarray(fractional), self._s0,
+                                       np.ascontiguousarray(cell), self._h0inv, self.reach, self.margin))
 
     def invalidate(self) -> None:
         self._s0 = None

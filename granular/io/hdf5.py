@@ -12,6 +12,7 @@ Schema (version 1)
 ``/history/<column>``      1-D arrays, one entry per recorded iteration (see ``HISTORY_COLUMNS``)
 ``/stages/<k>``            attributes: that stage's summary
 ``/checkpoint``            present while a run is unfinished: what ``--resume`` needs
+``/analysis/<name>``       results of the analyses the spec lists (datasets and attributes)
 root attributes            ``format`` = "granular-run", ``format_version`` = 1, ``spec`` (JSON),
                            ``complete`` (bool), ``provenance`` (JSON), and the summary figures
                            (``n_grains``, ``density``, ``pressure_ext``, ``pressure_ratio``, ...)
@@ -65,7 +66,8 @@ def check_writable(path: str | Path) -> Path:
 
 
 def write_run(path: str | Path, *, spec_json: str, state, history: dict, summary: dict,
-              provenance: dict, stages: list, complete: bool, checkpoint: dict | None = None) -> None:
+              provenance: dict, stages: list, complete: bool, checkpoint: dict | None = None,
+              analysis: dict | None = None) -> None:
     """Write a run file atomically (temporary file + fsync + rename)."""
     import h5py
 
@@ -100,6 +102,8 @@ def write_run(path: str | Path, *, spec_json: str, state, history: dict, summary
             if checkpoint is not None:
                 cg = f.create_group("checkpoint")
                 _write_tree(cg, checkpoint)
+            if analysis:
+                _write_tree(f.create_group("analysis"), analysis)
             f.flush()
         with open(tmp, "rb") as fh:
             os.fsync(fh.fileno())
@@ -129,7 +133,7 @@ def _write_tree(g, tree: dict):
     for k, v in tree.items():
         if isinstance(v, dict):
             _write_tree(g.create_group(k), v)
-        elif isinstance(v, np.ndarray):
+        elif isinstance(v, np.ndarray) and v.ndim > 0:
             g.create_dataset(k, data=v)
         else:
             g.attrs[k] = _attr(v)

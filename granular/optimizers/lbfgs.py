@@ -92,21 +92,10 @@ class _Memory:
 
     def direction(self, g: np.ndarray, D: np.ndarray) -> np.ndarray:
         """``-H·g`` by the two-loop recursion with ``H0 = γ·D``."""
-        slots = self.order()
-        q = g.copy()
-        a = np.empty(len(slots))
-        for k in range(len(slots) - 1, -1, -1):
-            j = slots[k]
-            a[k] = self.rho[j] * (self.S[j] @ q)
-            q -= a[k] * self.Y[j]
-        j = self.latest()
-        y = self.Y[j]
-        gamma = (1.0 / self.rho[j]) / (y @ (D * y))
-        r = gamma * (D * q)
-        for k, j in enumerate(slots):
-            b = self.rho[j] * (self.Y[j] @ r)
-            r += (a[k] - b) * self.S[j]
-        return -r
+        from ..kernels.lbfgs import two_loop
+
+        slots = np.array(self.order(), dtype=np.int64)
+        return two_loop(self.S, self.Y, self.rho, slots, g, D)
 
 
 class _Trial:

@@ -1,0 +1,53 @@
+"""The L-BFGS two-loop recursion (numba; the Python version spent ~0.2 ms per call in overhead)."""
+from __future__ import annotations
+
+import numpy as np
+
+from .._numba import jit
+
+
+@jit
+def _dot(a, b):
+    s = 0.0
+    for k in range(a.shape[0]):
+        s += a[k] * b[k]
+    return s
+
+
+@jit
+def two_loop(S, Y, rho, slots, g, D):
+    """``-H g`` with ``H0 = γ D``, ``γ = sᵀy/(yᵀDy)`` of the latest pair.
+
+    ``S, Y`` (m, n) hold pairs in the circular ``slots`` order (oldest first).
+    Operation order matches the textbook recursion.
+    """
+    n = g.shape[0]
+    m = slots.shape[0]
+    q = g.copy()
+    a = np.empty(m)
+    for k in range(m - 1, -1, -1):
+        j = slots[k]
+        a[k] = rho[j] * _dot(S[j], q)
+        ak = a[k]
+        Yj = Y[j]
+        for i in range(n):
+            q[i] -= ak * Yj[i]
+    j = slots[m - 1]
+    Yj = Y[j]
+    yDy = 0.0
+    for i in range(n):
+        yDy += Yj[i] * D[i] * Yj[i]
+    gamma = (1.0 / rho[j]) / yDy
+    r = np.empty(n)
+    for i in range(n):
+        r[i] = gamma * D[i] * q[i]
+    for k in range(m):
+        j = slots[k]
+        b = rho[j] * _dot(Y[j], r)
+        c = a[k] - b
+        Sj = S[j]
+        for i in range(n):
+            r[i] += c * Sj[i]
+    for i in range(n):
+        r[i] = -r[i]
+    return r
