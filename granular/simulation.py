@@ -152,7 +152,7 @@ class Simulation:
             c = self.potential.contacts(state.positions, state.orientations, state.cell,
                                         *_pairs(problem, state))
             if len(c.i):
-                depth = float(np.mean(c.overlap))
+                depth = float(np.mean(c.overlap if c.depth is None else c.depth))
             z = np.bincount(np.concatenate([c.i, c.j]), minlength=state.n_grains)
             n_rattlers, z_mean = _rattlers(z, c, state.n_grains)
         except NotImplementedError:

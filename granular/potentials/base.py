@@ -62,6 +62,11 @@ class Contacts:
         ``r_j - r_i`` with the image.
     overlap : ndarray, shape (M,)
         Overlap measure: depth ``σ_ij - r`` for spheres, volume for polyhedra.
+    depth : ndarray, shape (M,) or None
+        A contact depth (length): ``σ_ij - r`` for spheres; for polyhedra the
+        overlap volume over the size of its translational gradient,
+        ``V / |∂V/∂t|`` — the penetration of a face–face contact, half that of
+        an edge–face and a third of a vertex–face contact.  ``None``: use ``overlap``.
     """
 
     i: np.ndarray
@@ -70,6 +75,7 @@ class Contacts:
     force: np.ndarray
     branch: np.ndarray
     overlap: np.ndarray
+    depth: np.ndarray | None = None
 
 
 class Potential(Plugin, ABC):

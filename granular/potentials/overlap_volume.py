@@ -113,7 +113,12 @@ class OverlapVolume(Potential):
         pair_shift = np.asarray(pair_shift, dtype=np.float64)
         positions = np.asarray(positions, dtype=np.float64)
         branch = positions[pair_j] - positions[pair_i] + pair_shift @ np.asarray(cell, dtype=np.float64).T
-        return Contacts(pair_i[mask], pair_j[mask], pair_shift[mask], force[mask], branch[mask], vol[mask])
+        vm, fm = vol[mask], force[mask]
+        vp = 0.5 * (self._volume[self._species[pair_i[mask]]] + self._volume[self._species[pair_j[mask]]])
+        fnorm = np.sqrt(np.einsum("ij,ij->i", fm, fm))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            depth = np.where(fnorm > 0, self.params.modulus * vm * vm / (2.0 * vp * fnorm), 0.0)
+        return Contacts(pair_i[mask], pair_j[mask], pair_shift[mask], fm, branch[mask], vm, depth)
 
     def stiffness_scale(self) -> float:
         """``Y V_p^{1/3} / 2``: ``d²E/dδ²`` of a face–face contact of area ``V_p^{2/3}``.
