@@ -134,6 +134,20 @@ def first_crossing(traj, level):
     return {"wall_s": float(t[k]), "evaluations": int(ev[k])}
 
 
+def granular_tree():
+    """sha256 over granular/**/*.py (the tree may change between runs) and the newest mtime."""
+    import hashlib
+
+    root = Path(__file__).resolve().parents[1] / "granular"
+    h = hashlib.sha256()
+    newest = 0.0
+    for f in sorted(root.rglob("*.py")):
+        h.update(str(f.relative_to(root)).encode())
+        h.update(f.read_bytes())
+        newest = max(newest, f.stat().st_mtime)
+    return {"sha256": h.hexdigest()[:16], "newest_mtime": time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(newest))}
+
+
 def versions(peer_python):
     v = {"python": platform.python_version(), "numpy": np.__version__}
     for mod in ("scipy", "numba"):
@@ -188,6 +202,7 @@ def main():
             with open(args.out, "a") as f:
                 f.write(line + "\n")
 
+    tree = granular_tree()
     peer_cell = "variable" if args.cell == "variable" else "fixed"
     proc = peer = None
     if args.with_lammps or args.with_ase:
@@ -201,7 +216,7 @@ def main():
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
     meta = {"record": "meta", "argv": sys.argv, "peer_cmd": proc.args if proc else None,
             "nproc": os.cpu_count(), "cpu": _cpu_model(), "loadavg": os.getloadavg(),
-            "versions": versions(args.peer_python if proc else None),
+            "versions": versions(args.peer_python if proc else None), "granular_tree": tree,
             "time": time.strftime("%Y-%m-%dT%H:%M:%S")}
     out, traj = granular_run(args.peers, args.n, args.seed, args.cell, json.loads(args.optimizer),
                              args.tol, args.time_limit)

@@ -16,30 +16,40 @@ SUMMARY_KEYS = ("n_grains", "density", "pressure_ext", "pressure_ratio", "max_sh
 
 
 class ProgressDisplay:
-    """One status line on stderr (tqdm): iteration, density, p_int/p_ext, residual, elapsed."""
+    """A status line per stage on stderr (tqdm): iteration, density, p_int/p_ext,
+    residuals, contacts, elapsed time and rate."""
 
     def __init__(self, total_stages: int):
+        self.total = total_stages
+        self.bar = None
+        self._n = 0
+
+    def _open(self, stage: int, label: str):
         from tqdm import tqdm
 
         self.bar = tqdm(total=None, file=sys.stderr, unit="it", dynamic_ncols=True, mininterval=0.5,
-                        bar_format="{desc} {n_fmt} it [{elapsed}, {rate_fmt}] {postfix}")
-        self.total = total_stages
+                        desc=f"stage {stage + 1}/{self.total} {label}",
+                        bar_format="{desc}: {n_fmt} it [{elapsed}, {rate_fmt}] {postfix}")
         self._n = 0
 
     def update(self, stage: int, label: str, iteration: int, res: dict):
-        self.bar.set_description_str(f"stage {stage + 1}/{self.total} {label}", refresh=False)
+        if self.bar is None:
+            self._open(stage, label)
         self.bar.set_postfix_str(
             f"φ={res['density']:.5f} p_int/p={res['pressure_ratio']:.6f} "
-            f"force={res['force']:.2e} stress={res['stress']:.2e} Z={res['n_contacts']}", refresh=False)
+            f"force={res['force']:.2e} stress={res['stress']:.2e} contacts={res['n_contacts']}",
+            refresh=False)
         self.bar.update(iteration - self._n)
         self._n = iteration
 
     def next_stage(self):
-        self._n = 0
-        self.bar.reset()
+        self.close()
 
     def close(self):
-        self.bar.close()
+        if self.bar is not None:
+            self.bar.refresh()
+            self.bar.close()
+            self.bar = None
 
 
 def execute(sim, out=None, progress=False, resume=False) -> RunResult:

@@ -20,7 +20,7 @@ __all__ = ["MeshPolyhedron", "MeshParams"]
 class MeshParams(Parameters):
     path: str = Field(..., description="Mesh file (STL, OBJ, PLY, ...) of a closed convex surface.")
     volume: float | None = Field(
-        1.0, gt=0, description="Scale the grain to this volume (length units cubed); "
+        1.0, ge=1e-30, le=1e30, description="Scale the grain to this volume (length units cubed); "
                                "None keeps the size in the file.")
 
 

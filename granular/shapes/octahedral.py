@@ -36,7 +36,7 @@ class OctahedralParams(Parameters):
     s: float = Field(..., ge=0.0, le=1.0,
                      description="Shape parameter 0.5 (√3 d111/d100 - 1): 0 octahedron, 0.25 truncated "
                                  "octahedron, 0.5 cuboctahedron, 1 cube.")
-    volume: float = Field(1.0, gt=0, description="Volume of the grain, in length units cubed.")
+    volume: float = Field(1.0, ge=1e-30, le=1e30, description="Volume of the grain, in length units cubed (1e-30 … 1e30).")
 
 
 def _signed_permutations(point) -> np.ndarray:

@@ -45,7 +45,7 @@ class PolyhedronParams(Parameters):
         ..., description="Points (N, 3), N >= 4, in length units; the grain is their convex hull "
                          "(interior points are dropped).")
     volume: float | None = Field(
-        1.0, gt=0, description="Scale the grain to this volume (length units cubed); "
+        1.0, ge=1e-30, le=1e30, description="Scale the grain to this volume (length units cubed); "
                                "None keeps the size of the given vertices.")
 
     @field_validator("vertices")
@@ -62,7 +62,7 @@ class PolyhedronParams(Parameters):
 class SolidParams(Parameters):
     """Parameters of a polyhedron whose shape is fixed by its class (only its size is free)."""
 
-    volume: float = Field(1.0, gt=0, description="Volume of the grain, in length units cubed.")
+    volume: float = Field(1.0, ge=1e-30, le=1e30, description="Volume of the grain, in length units cubed (1e-30 … 1e30).")
 
 
 def _readonly(array: np.ndarray, dtype=np.float64) -> np.ndarray:

@@ -10,7 +10,7 @@ from .base import Shape
 
 
 class SphereParams(Parameters):
-    diameter: float = Field(1.0, gt=0, description="Diameter, in length units.")
+    diameter: float = Field(1.0, ge=1e-10, le=1e10, description="Diameter, in length units (1e-10 … 1e10).")
 
 
 class Sphere(Shape):
