@@ -1,6 +1,7 @@
 """Narrow-phase timing: µs per pair of the overlap-volume pair loop.
 
-Run ``python benchmarks/bench_clip.py [--pairs 400] [--repeats 9] [--no-reference]``.
+Run ``python benchmarks/bench_clip.py [--pairs 400] [--repeats 9] [--no-reference]
+[--shapes cube,octahedral] [--targets 1e-2] [--no-separated]``.
 
 For each shape and target overlap ``V/V_p`` the script builds random pairs
 (random orientations, random direction, distance bisected to the target
@@ -14,6 +15,15 @@ numba).  Two figures are reported, both medians over repeats:
   repeated, so the once-per-evaluation rotation of the grains is excluded;
 * ``pair + rotation`` — ``t(M pairs)/M`` with two grains rotated per pair (an
   upper bound: in a packing a grain has several contacts).
+
+The target ``0`` (row ``separated``) times pairs whose bounding spheres overlap
+but whose volumes are zero (random distance below the sum of circumradii):
+the cost of rejecting a non-touching candidate pair, mostly the separating-axis
+pre-test.
+
+On a shared machine, read the ``min`` column with many ``--repeats`` and a
+small ``--rep`` (e.g. ``--repeats 60 --rep 4``: short timing windows are less
+often disturbed), and compare two versions in the same session, alternating.
 
 scipy (``HalfspaceIntersection`` + ``ConvexHull`` with a Chebyshev-centre
 ``linprog``) and manifold3d (float64 mesh boolean, meshes built per call) are timed per pair on a few pairs for
@@ -33,17 +43,26 @@ from granular.overlap import overlap, packed
 
 SHAPES = [("cube", {}, "cube"), ("tetrahedron", {}, "tetrahedron"),
           ("octahedral", {"s": 0.75}, "truncated cube (s=0.75)")]
-TARGETS = [1e-4, 1e-2, 1e-1]
+TARGETS = [1e-4, 1e-2, 1e-1, 0.0]
 
 
 def make_pairs(shape, target, m, rng):
-    """``m`` random poses ``(q_a, q_b, d)`` with ``V/V_p = target`` (to bisection precision)."""
+    """``m`` random poses ``(q_a, q_b, d)`` with ``V/V_p = target`` (to bisection precision).
+
+    ``target = 0``: separated pairs with overlapping bounding spheres (distance
+    uniform in ``[0, 2 r_circ)``, kept when the volume is zero).
+    """
     out = []
     while len(out) < m:
         qa, qb = random_quaternions(rng, 2)
         u = rng.normal(size=3)
         u /= np.linalg.norm(u)
         f = lambda r: overlap(shape, np.zeros(3), qa, shape, u * r, qb).volume / shape.volume  # noqa: E731
+        if target == 0.0:
+            r = rng.uniform(0.0, 2.0 * shape.circumradius)
+            if f(r) == 0.0:
+                out.append((qa, qb, u * r))
+            continue
         lo, hi = 0.0, 2.0 * shape.circumradius
         if f(lo) < target:
             continue
@@ -127,12 +146,28 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=9)
     ap.add_argument("--rep", type=int, default=11, help="pair-list repetitions for the marginal cost")
     ap.add_argument("--no-reference", action="store_true", help="skip scipy and manifold3d")
+    ap.add_argument("--shapes", default="", help="comma-separated subset of: "
+                    + ", ".join(k for k, _, _ in SHAPES))
+    ap.add_argument("--targets", default="", help="comma-separated subset of V/V_p values "
+                    "(0 = separated pairs with overlapping bounding spheres)")
+    ap.add_argument("--no-separated", action="store_true", help="skip the separated-pair rows")
     a = ap.parse_args(argv)
-    rng = np.random.default_rng(2024)
+    kinds = [k for k in a.shapes.split(",") if k]
+    bad = set(kinds) - {k for k, _, _ in SHAPES}
+    if bad:
+        ap.error(f"unknown shapes {sorted(bad)}")
+    targets = [float(t) for t in a.targets.split(",") if t] or TARGETS
+    if a.no_separated:
+        targets = [t for t in targets if t != 0.0]
     rows = []
     for kind, kw, label in SHAPES:
+        if kinds and kind not in kinds:
+            continue
         shape = shapes.create(kind, **kw)
-        for target in TARGETS:
+        for target in targets:
+            # one generator per (shape, target): a subset run times the same pairs as a full run
+            rng = np.random.default_rng([2024, [k for k, _, _ in SHAPES].index(kind), int(round(-np.log10(target)))
+                                         if target > 0 else 99])
             poses = make_pairs(shape, target, a.pairs, rng)
             args = loop_args(shape, poses)
             t1 = time_loop(args, a.pairs, 1, a.repeats)
@@ -140,11 +175,14 @@ def main(argv=None):
             marg = (np.median(tr) - np.median(t1)) / ((a.rep - 1) * a.pairs) * 1e6
             marg_min = (tr.min() - t1.min()) / ((a.rep - 1) * a.pairs) * 1e6
             incl = np.median(t1) / a.pairs * 1e6
-            row = [label, f"{target:g}", f"{marg:.3f}", f"{marg_min:.3f}", f"{incl:.3f}"]
-            if not a.no_reference:
+            row = [label, f"{target:g}" if target > 0 else "separated", f"{marg:.3f}", f"{marg_min:.3f}",
+                   f"{incl:.3f}"]
+            if not a.no_reference and target > 0:
                 ts = per_call(lambda qa, qb, d: scipy_volume(shape, qa, qb, d), poses, 20) * 1e6
                 tm = per_call(lambda qa, qb, d: manifold_volume(shape, qa, qb, d), poses, 50) * 1e6
                 row += [f"{ts:.0f}", f"{tm:.0f}", f"{ts / marg:.0f}×", f"{tm / marg:.0f}×"]
+            elif not a.no_reference:
+                row += ["", "", "", ""]
             rows.append(row)
     head = ["shape", "V/V_p", "pair µs (median)", "pair µs (min)", "pair + rotation µs"]
     if not a.no_reference:

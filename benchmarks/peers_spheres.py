@@ -73,7 +73,7 @@ def granular_run(peers, n, seed, cell_kind, optimizer, tol, time_limit, p=1e-4):
     prob = EnthalpyProblem(state, pot, bp, cell, p, limits=StepLimits(), tolerances=Tolerances(tol, tol))
     marks = {}
     snap_x = {}
-    traj_t, traj_ev, traj_worst = [], [], []
+    traj_t, traj_c, traj_ev, traj_worst = [], [], [], []
 
     # JIT-compile / warm everything the optimizer touches outside the timed region
     x0 = prob.x0
@@ -88,21 +88,25 @@ def granular_run(peers, n, seed, cell_kind, optimizer, tol, time_limit, p=1e-4):
         r = info.check.residuals
         worst = max(r["force"], r["stress"])
         t = time.perf_counter() - t0
+        c = time.process_time() - c0
         traj_t.append(t)
+        traj_c.append(c)
         traj_ev.append(prob.evaluations)
         traj_worst.append(worst)
         for level in LEVELS:
             if worst <= level and level not in marks:
-                marks[level] = {"wall_s": t, "evaluations": prob.evaluations, "iterations": info.iteration,
+                marks[level] = {"wall_s": t, "cpu_s": c, "evaluations": prob.evaluations, "iterations": info.iteration,
                                 "force": r["force"], "cell": r["stress"]}
                 if level in (1e-8, 1e-10):
                     snap_x[level] = info.x.copy()
         return t > time_limit
 
     load0 = os.getloadavg()
+    c0 = time.process_time()
     t0 = time.perf_counter()
     res = opt.minimize(prob, prob.x0, callback=cb, max_iterations=10_000_000)
     wall = time.perf_counter() - t0
+    cpu = time.process_time() - c0
     load1 = os.getloadavg()
 
     def judge(x):
@@ -111,7 +115,7 @@ def granular_run(peers, n, seed, cell_kind, optimizer, tol, time_limit, p=1e-4):
         return {k: a[k] for k in PEER_KEYS}
 
     out = {"tool": "granular", "n": n, "seed": seed, "p": p, "cell": cell_kind, "optimizer": optimizer,
-           "tol": tol, "time_limit": time_limit, "wall_s": wall,
+           "tol": tol, "time_limit": time_limit, "wall_s": wall, "cpu_s": cpu,
            "evaluations": prob.evaluations, "iterations": res.iterations, "converged": res.converged,
            "message": res.message, "final_residuals": {k: res.check.residuals[k] for k in ("force", "stress")}
            if res.check else None,
@@ -119,19 +123,19 @@ def granular_run(peers, n, seed, cell_kind, optimizer, tol, time_limit, p=1e-4):
            "peer_evaluator": judge(res.x),
            "peer_evaluator_at_1e-08": judge(snap_x[1e-8]) if 1e-8 in snap_x else None,
            "loadavg_start": load0, "loadavg_end": load1}
-    traj = (np.array(traj_t), np.array(traj_ev), np.minimum.accumulate(np.array(traj_worst))
+    traj = (np.array(traj_t), np.array(traj_c), np.array(traj_ev), np.minimum.accumulate(np.array(traj_worst))
             if traj_worst else np.array([]))
     return out, traj
 
 
 def first_crossing(traj, level):
     """(wall_s, evaluations) at which granular's worst residual first fell to <= level."""
-    t, ev, best = traj
+    t, c, ev, best = traj
     idx = np.flatnonzero(best <= level)
     if not len(idx):
         return None
     k = int(idx[0])
-    return {"wall_s": float(t[k]), "evaluations": int(ev[k])}
+    return {"wall_s": float(t[k]), "cpu_s": float(c[k]), "evaluations": int(ev[k])}
 
 
 def granular_tree():
@@ -218,6 +222,10 @@ def main():
             "nproc": os.cpu_count(), "cpu": _cpu_model(), "loadavg": os.getloadavg(),
             "versions": versions(args.peer_python if proc else None), "granular_tree": tree,
             "time": time.strftime("%Y-%m-%dT%H:%M:%S")}
+    import resource
+
+    ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+    child_cpu0 = ru.ru_utime + ru.ru_stime
     out, traj = granular_run(args.peers, args.n, args.seed, args.cell, json.loads(args.optimizer),
                              args.tol, args.time_limit)
     emit(meta)
@@ -225,27 +233,35 @@ def main():
     if proc is None:
         return
     raw = proc.communicate()[0].strip().splitlines()
+    ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+    peer_cpu = ru.ru_utime + ru.ru_stime - child_cpu0
     if proc.returncode != 0 or not raw:
         emit({"tool": peer, "error": f"peer exited with {proc.returncode}", "stdout_tail": raw[-5:]})
         return
     lam = json.loads(raw[-1])
     lam["loadavg_end"] = os.getloadavg()
+    lam["process_cpu_s"] = peer_cpu  # whole peer process, python start-up included
     lam["history"] = lam.get("history", [])[-3:]
     emit(lam)
     # the level the peer really reached (worst of its two residuals, peer evaluator)
     peer_level = max(lam["fmax_over_mean_contact"], lam["cell_residual"])
     cmp = {"record": "comparison", "peer": peer, "n": args.n, "cell": args.cell,
            "peer_converged_to_peer_tol": lam.get("converged"), "peer_tol": args.peer_tol,
-           "peer_level_reached": peer_level, "peer_wall_s": lam["wall_s"],
+           "peer_level_reached": peer_level, "peer_wall_s": lam["wall_s"], "peer_process_cpu_s": peer_cpu,
            "peer_evaluations": lam["evaluations"], "peer_iterations": lam["iterations"]}
     target = args.peer_tol if lam.get("converged") else peer_level
     g = first_crossing(traj, target)
     cmp["granular_at_target"] = {"target": target, **(g or {"wall_s": None, "evaluations": None})}
     if g:
         cmp["ratio_wall_peer_over_granular"] = lam["wall_s"] / g["wall_s"]
+        cmp["ratio_cpu_peer_process_over_granular"] = peer_cpu / g["cpu_s"]
         cmp["ratio_evals_peer_over_granular"] = lam["evaluations"] / max(1, g["evaluations"])
     cmp["peer_us_per_eval"] = 1e6 * lam["wall_s"] / max(1, lam["evaluations"])
     cmp["granular_us_per_eval"] = 1e6 * out["wall_s"] / max(1, out["evaluations"])
+    cmp["peer_cpu_us_per_eval"] = 1e6 * peer_cpu / max(1, lam["evaluations"])
+    cmp["granular_cpu_us_per_eval"] = 1e6 * out["cpu_s"] / max(1, out["evaluations"])
+    cmp["loadavg_start"] = meta["loadavg"]
+    cmp["loadavg_end"] = lam["loadavg_end"]
     emit(cmp)
 
 

@@ -96,9 +96,13 @@ def _load(role: str, name: str) -> type:
         cls = ep.load()
     except Exception as exc:  # a broken plugin is an error, not a warning
         raise RegistryError(f"{role} plugin {name!r} ({ep.value}) failed to import: {exc}") from exc
-    # The entry-point name is the spec name ("kind").  A class registered under
-    # several names (aliases) gets one subclass per name so kinds stay exact.
-    if getattr(cls, "kind", None) != name:
+    # The entry-point name is the spec name ("kind").  A class that does not
+    # declare its own kind takes the name it is registered under; a class
+    # registered under a second name (an alias) gets a subclass per extra name.
+    own = cls.__dict__.get("kind", "")
+    if not own:
+        cls.kind = name
+    elif own != name:
         cls = type(cls.__name__, (cls,), {"kind": name, "__module__": cls.__module__,
                                           "__qualname__": cls.__qualname__, "__doc__": cls.__doc__})
     return cls

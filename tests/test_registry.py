@@ -170,10 +170,6 @@ SPHERE_SPEC = {"seed": 1, "grains": [{"shape": {"kind": "sphere", "diameter": 1.
                "stress": {"pressure": 1e-3}}
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: validating a spec loads the default broad phase class "
-                   "granular.broadphase.celllist:CellList, whose module imports numba at import time "
-                   "(`from .._numba import jit` + module-level @jit), so RunSpec validation imports numba "
-                   "(and numba imports scipy)")
 def test_validating_a_sphere_spec_imports_nothing_heavy():
     loaded = _modules_after(f"""
         import granular

@@ -225,11 +225,9 @@ def test_from_file_names_the_file(tmp_path):
 
 
 # Accepted specs must describe grains with finite geometry (the spec module promises
-# "NaN/inf and out-of-range numbers are errors").  Extreme but finite sizes pass the
-# ``gt=0`` checks and give shapes whose volume or radii overflow to inf/NaN.
-@pytest.mark.xfail(strict=True, reason="BUG: extreme shape sizes validate but give non-finite geometry "
-                   "(sphere diameter 1e300: volume raises OverflowError; octahedral volume 1e300: "
-                   "NaN circumradius; tetrahedron volume 1e-320: NaN inradius)")
+# "NaN/inf and out-of-range numbers are errors").  Extreme but finite sizes used to pass
+# the ``gt=0`` checks and give shapes whose volume or radii overflow to inf/NaN
+# (found by this suite; the shapes now bound their sizes).
 @pytest.mark.parametrize("shape", [{"kind": "sphere", "diameter": 1e300},
                                    {"kind": "octahedral", "s": 0.5, "volume": 1e300},
                                    {"kind": "tetrahedron", "volume": 1e-320}],

@@ -508,8 +508,22 @@ def clip_reduce(rv, a, nva, gvmap, gnbr, gflab, g0, ng, rn, b, pd, order, nord, 
     return 0
 
 
+@jit
+def species_inradius(foff, offsets):
+    """Radius of the largest ball about each species' centroid inside it (its smallest plane offset)."""
+    ns = foff.shape[0] - 1
+    rin = np.empty(ns)
+    for s in range(ns):
+        m = np.inf
+        for f in range(foff[s], foff[s + 1]):
+            m = min(m, offsets[f])
+        rin[s] = m
+    return rin
+
+
 @jit(inline=True)
-def separating_test(rv, rn, offsets, a, nva, fa0, fa, ra, b, nvb, fb0, fb, rb, dx, dy, dz, pd, key, order):
+def separating_test(rv, rn, offsets, a, nva, fa0, fa, ra, rina, b, nvb, fb0, fb, rb, rinb,
+                    dx, dy, dz, pd, key, order):
     """Face-normal separating-axis test, and the planes of B that cut A, sorted.
 
     Parameters
@@ -526,6 +540,12 @@ def separating_test(rv, rn, offsets, a, nva, fa0, fa, ra, b, nvb, fb0, fb, rb, d
         the other grain's centroid exceeds that grain's radius is decided
         without looping over vertices (the radius is inflated by 1e-12 so the
         shortcut never decides a case the vertex test would decide otherwise).
+    rina, rinb : float
+        In-radii about the centroids (smallest plane offsets).  Every plane
+        through a point at depth ≥ ``rin`` inside a grain has a vertex of the
+        grain on either side, so a plane with the other grain's centroid that
+        deep neither separates nor misses it; such planes are decided without
+        looping over vertices (the radius is deflated by 1e-12).
     dx, dy, dz : float
         ``c_B − c_A`` (the pair frame has A's centroid at the origin).
     pd, key, order : (≥ F_B,) float64, float64, int64
@@ -538,55 +558,78 @@ def separating_test(rv, rn, offsets, a, nva, fa0, fa, ra, b, nvb, fb0, fb, rb, d
         ``-1`` if a face normal of A or B separates the grains (``V = 0``),
         else the number of B's planes that cut A (a plane with every vertex of
         A inside cannot clip what remains of A, and is skipped).
+
+    Notes
+    -----
+    The decisions are those of the exhaustive test (every vertex against every
+    plane); the shortcuts only skip work whose outcome is certain.  B's planes
+    are first screened by A's bounding sphere alone, then A's planes are tested
+    (stopping at the first vertex of B inside), and last B's remaining planes
+    are scanned for the sort key.
     """
-    nord = 0
     rra = ra * (1.0 + 1e-12)
     rrb = rb * (1.0 + 1e-12)
+    sina = rina * (1.0 - 1e-12)
+    sinb = rinb * (1.0 - 1e-12)
+    # B's planes in the pair frame; rejection by A's bounding sphere alone
     for k in range(fb):
-        nx = rn[b, k, 0]
-        ny = rn[b, k, 1]
-        nz = rn[b, k, 2]
-        d = offsets[fb0 + k] + nx * dx + ny * dy + nz * dz
+        d = offsets[fb0 + k] + rn[b, k, 0] * dx + rn[b, k, 1] * dy + rn[b, k, 2] * dz
         pd[k] = d
-        if d > rra:
-            continue
         if d < -rra:
             return -1
-        mn = np.inf
-        mx = -np.inf
-        for v in range(nva):
-            s = nx * rv[a, v, 0] + ny * rv[a, v, 1] + nz * rv[a, v, 2] - d
-            if s < mn:
-                mn = s
-            if s > mx:
-                mx = s
-        if mn > 0.0:
-            return -1
-        if mx > 0.0:
-            j = nord
-            while j > 0 and key[j - 1] < mn:
-                key[j] = key[j - 1]
-                order[j] = order[j - 1]
-                j -= 1
-            key[j] = mn
-            order[j] = k
-            nord += 1
+    # A's planes: plane k separates iff every vertex of B has n·x − d > 0
     for k in range(fa):
         nx = rn[a, k, 0]
         ny = rn[a, k, 1]
         nz = rn[a, k, 2]
         d = offsets[fa0 + k] - (nx * dx + ny * dy + nz * dz)
-        if d > rrb:
+        if d >= -sinb:
             continue
         if d < -rrb:
             return -1
-        mn = np.inf
+        sep = True
         for v in range(nvb):
-            s = nx * rv[b, v, 0] + ny * rv[b, v, 1] + nz * rv[b, v, 2] - d
-            if s < mn:
-                mn = s
-        if mn > 0.0:
+            if nx * rv[b, v, 0] + ny * rv[b, v, 1] + nz * rv[b, v, 2] - d <= 0.0:
+                sep = False
+                break
+        if sep:
             return -1
+    # B's planes: min over A (rejection and sort key), max over A (does it cut?)
+    nord = 0
+    for k in range(fb):
+        d = pd[k]
+        if d > rra:
+            continue
+        nx = rn[b, k, 0]
+        ny = rn[b, k, 1]
+        nz = rn[b, k, 2]
+        mn = np.inf
+        if d <= sina:
+            # A's centroid is at least rin_A from the plane, inside: the plane cuts A
+            for v in range(nva):
+                s = nx * rv[a, v, 0] + ny * rv[a, v, 1] + nz * rv[a, v, 2] - d
+                if s < mn:
+                    mn = s
+            if mn > 0.0:
+                return -1
+        else:
+            mx = -np.inf
+            for v in range(nva):
+                s = nx * rv[a, v, 0] + ny * rv[a, v, 1] + nz * rv[a, v, 2] - d
+                if s < mn:
+                    mn = s
+                if s > mx:
+                    mx = s
+            if not mx > 0.0:
+                continue
+        j = nord
+        while j > 0 and key[j - 1] < mn:
+            key[j] = key[j - 1]
+            order[j] = order[j - 1]
+            j -= 1
+        key[j] = mn
+        order[j] = k
+        nord += 1
     return nord
 
 
@@ -672,8 +715,10 @@ def pair_overlap(voff, verts, foff, normals, offsets, goff, gvmap, gnbr, gflab,
     rb = 0.0
     for v in range(voff[sb], voff[sb + 1]):
         rb = max(rb, np.sqrt(verts[v, 0] ** 2 + verts[v, 1] ** 2 + verts[v, 2] ** 2))
-    nord = separating_test(rv, rn, offsets, 0, voff[sa + 1] - voff[sa], foff[sa], foff[sa + 1] - foff[sa], ra,
-                           1, voff[sb + 1] - voff[sb], foff[sb], foff[sb + 1] - foff[sb], rb,
+    rin = species_inradius(foff, offsets)
+    nord = separating_test(rv, rn, offsets,
+                           0, voff[sa + 1] - voff[sa], foff[sa], foff[sa + 1] - foff[sa], ra, rin[sa],
+                           1, voff[sb + 1] - voff[sb], foff[sb], foff[sb + 1] - foff[sb], rb, rin[sb],
                            dvec[0], dvec[1], dvec[2], pd, key, order)
     if nord < 0:
         return 0
@@ -746,6 +791,7 @@ def overlap_pair_loop(voff, verts, foff, normals, offsets, goff, gvmap, gnbr, gf
     rv = np.empty((n, vmax, 3))
     rn = np.empty((n, fmax, 3))
     rotate_species(voff, verts, foff, normals, species, orientations, rv, rn)
+    rin = species_inradius(foff, offsets)
     cap = 4 * (gmax + 4 * fmax) + 64
     pos = np.empty((cap, 3))
     nbr = np.empty((cap, 3), dtype=np.int64)
@@ -780,9 +826,11 @@ def overlap_pair_loop(voff, verts, foff, normals, offsets, goff, gvmap, gnbr, gf
         rr = sp_radius[si] + sp_radius[sj]
         if dx * dx + dy * dy + dz * dz >= rr * rr:
             continue
-        nord = separating_test(rv, rn, offsets, i, voff[si + 1] - voff[si], foff[si], foff[si + 1] - foff[si],
-                               sp_radius[si], j, voff[sj + 1] - voff[sj], foff[sj], foff[sj + 1] - foff[sj],
-                               sp_radius[sj],
+        nord = separating_test(rv, rn, offsets,
+                               i, voff[si + 1] - voff[si], foff[si], foff[si + 1] - foff[si],
+                               sp_radius[si], rin[si],
+                               j, voff[sj + 1] - voff[sj], foff[sj], foff[sj + 1] - foff[sj],
+                               sp_radius[sj], rin[sj],
                                dx, dy, dz, pdb, key, order)
         if nord < 0:
             continue
