@@ -84,6 +84,21 @@ def cmd_run(args) -> int:
     return 0 if s["converged"] else 1
 
 
+def cmd_analyze(args) -> int:
+    from .analyze import analyze_file, to_jsonable
+
+    results = analyze_file(args.run, args.names or None)
+    if args.json:
+        print(json.dumps(to_jsonable(results)))
+    else:
+        for kind, res in results.items():
+            scalars = {k: v for k, v in res.items() if isinstance(v, (int, float, bool))}
+            print(f"{kind}: " + ", ".join(f"{k}={v:.6g}" if isinstance(v, float) else f"{k}={v}"
+                                          for k, v in scalars.items()))
+        print(f"stored under /analysis in {args.run}")
+    return 0
+
+
 def cmd_plugins(args) -> int:
     from .registry import all_plugins
 
@@ -122,6 +137,11 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--quiet", action="store_true", help="no progress display")
     r.add_argument("--json", action="store_true", help="print the summary as one JSON line (last line)")
     r.set_defaults(func=cmd_run)
+    an = sub.add_parser("analyze", help="run analyses on a saved run and store them in the file")
+    an.add_argument("run", metavar="RUN.h5")
+    an.add_argument("names", nargs="*", help="analyses to run (default: those the spec lists)")
+    an.add_argument("--json", action="store_true", help="print the results as one JSON line")
+    an.set_defaults(func=cmd_analyze)
     pl = sub.add_parser("plugins", help="list registered plugins by group")
     pl.add_argument("--json", action="store_true")
     pl.set_defaults(func=cmd_plugins)

@@ -99,10 +99,11 @@ def execute(sim, out=None, progress=False, resume=False) -> RunResult:
                        checkpoint=ck, analysis=analysis)
         last_write[0] = time.perf_counter()
 
+    stopped = [None]
     try:
         for k in range(start_stage, len(stages)):
             stage = stages[k]
-            problem = sim.problem(state, stage.pressure, stage.deviatoric)
+            problem = sim.problem(state, stage.pressure, stage.deviatoric, stage.cell)
             x0 = problem.x0
             opt_state = None
             base_iter = totals["iterations"]
@@ -153,11 +154,21 @@ def execute(sim, out=None, progress=False, resume=False) -> RunResult:
             totals["evaluations"] = base_eval + problem.evaluations
             summary_k = sim.stage_summary(problem, result.x, result)
             summary_k["label"] = stage.label
-            done.append(summary_k)
             state = problem.state(result.x)
+            if sim.protocol.analyses_every_stage and sim.analyses:
+                for kind, res in run_analyses(sim, state, stage).items():
+                    for key, val in res.items():
+                        if isinstance(val, (bool, int, float, np.integer, np.floating)):
+                            summary_k[f"{kind}.{key}"] = val
+                sim.potential.prepare(state.shapes, state.species)
+            done.append(summary_k)
             totals["wall"] = time.perf_counter() - t_start
             if display is not None:
                 display.next_stage()
+            reason = sim.protocol.should_stop(done)
+            if reason:
+                stopped[0] = reason
+                break
             if k + 1 < len(stages):
                 save(False, state, {"stage": k + 1, "iterations": totals["iterations"],
                                     "evaluations": totals["evaluations"], "wall_time_s": totals["wall"]})
@@ -166,6 +177,11 @@ def execute(sim, out=None, progress=False, resume=False) -> RunResult:
             display.close()
     summary = _partial_summary(sim, done, totals, t_start)
     summary.update(sim.protocol.summarize(done))
+    if stopped[0]:
+        summary["outcome"] = stopped[0]
+        summary["converged"] = False
+    else:
+        summary["outcome"] = "completed" if summary["converged"] else "not converged"
     analysis = run_analyses(sim, state, stages[-1]) if sim.analyses else None
     save(True, state, None, summary, analysis)
     hist = {c: np.asarray(v) for c, v in history.items()}

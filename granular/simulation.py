@@ -128,9 +128,11 @@ class Simulation:
             q[oriented] = random_quaternions(rng, int(oriented.sum()))
         return State(np.eye(3) * L, frac, q, self.species.copy(), list(self.shapes))
 
-    def problem(self, state: State, pressure: float, deviatoric) -> EnthalpyProblem:
+    def problem(self, state: State, pressure: float, deviatoric, cell: dict | None = None) -> EnthalpyProblem:
+        """The enthalpy problem of one stage (``cell``: a cell entry overriding the spec's)."""
         lim, conv = self.spec.limits, self.spec.convergence
-        return EnthalpyProblem(state, self.potential, self.broad_phase, self.cell, pressure, deviatoric,
+        strategy = self.cell if cell is None else registry.create("cells", cell)
+        return EnthalpyProblem(state, self.potential, self.broad_phase, strategy, pressure, deviatoric,
                                limits=StepLimits(lim.displacement, lim.rotation, lim.strain),
                                tolerances=Tolerances(conv.force, conv.stress))
 

@@ -31,6 +31,8 @@ class Stage:
     label: str
     pressure: float
     deviatoric: np.ndarray = field(default_factory=lambda: np.zeros((3, 3)))
+    #: Cell strategy entry for this stage (``None``: the spec's cell).
+    cell: dict | None = None
 
 
 class Protocol(Plugin, ABC):
@@ -40,6 +42,13 @@ class Protocol(Plugin, ABC):
     def stages(self, pressure: float, deviatoric: np.ndarray) -> list[Stage]:
         """The schedule, given the spec's external stress."""
 
+    #: Run the spec's analyses after every stage (their scalars join the stage summary).
+    analyses_every_stage: bool = False
+
     def summarize(self, stage_results: list[dict]) -> dict:
         """Protocol-level figures from the per-stage summaries (default: none)."""
         return {}
+
+    def should_stop(self, stage_results: list[dict]) -> str | None:
+        """A reason to end the schedule early (e.g. the packing flowed), or ``None``."""
+        return None

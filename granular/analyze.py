@@ -1,0 +1,76 @@
+"""``granular analyze``: run analyses on a saved state and store them in the file."""
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+
+def analyze_file(path: str | Path, names: list[str] | None = None) -> dict:
+    """Run the analyses the stored spec lists (or ``names``) on the file's state and
+    write them under ``/analysis`` (atomically: copy, update, fsync, rename)."""
+    import h5py
+
+    from . import registry
+    from .analyses.base import AnalysisInput
+    from .io.hdf5 import _write_tree, open_run, read_run, read_state
+    from .spec import RunSpec
+
+    path = Path(path)
+    data = read_run(path)
+    stored = data.get("spec")
+    stored = json.loads(stored) if isinstance(stored, str) else stored
+    spec = RunSpec.from_data(stored, source=f"{path} (stored spec)")
+    entries = [{"kind": n} for n in names] if names else list(spec.analyses)
+    if not entries:
+        raise ValueError(f"{path}: the stored spec lists no analyses; name some "
+                         f"(available: {', '.join(registry.available('analyses'))})")
+    analyses = [registry.create("analyses", e) for e in entries]
+    shapes = [registry.create("shapes", g.shape) for g in spec.grains]
+    state = read_state(path, shapes=shapes)
+    potential = registry.create("potentials", spec.potential)
+    potential.prepare(state.shapes, state.species)
+    stage_p = float(data.get("pressure_ext", spec.stress.pressure))
+    inp = AnalysisInput(state, potential, stage_p, np.array(spec.stress.deviatoric, dtype=float))
+    results = {a.kind: a.compute(inp) for a in analyses}
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        with open_run(path) as src, h5py.File(tmp, "w") as dst:
+            for k, v in src.attrs.items():
+                dst.attrs[k] = v
+            for k in src:
+                if k != "analysis":
+                    src.copy(src[k], dst, name=k)
+            old = src.get("analysis")
+            g = dst.create_group("analysis")
+            if old is not None:
+                for k in old:
+                    if k not in results:
+                        old.copy(old[k], g, name=k)
+            _write_tree(g, results)
+        with open(tmp, "rb") as fh:
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return results
+
+
+def to_jsonable(obj):
+    if isinstance(obj, dict):
+        return {k: to_jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [to_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return to_jsonable(obj.tolist())
+    if isinstance(obj, (np.floating, float)):
+        v = float(obj)
+        return v if np.isfinite(v) else None
+    if isinstance(obj, (np.integer,)):
+        return int(obj)
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    return obj
