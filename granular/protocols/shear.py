@@ -101,7 +101,7 @@ class OscillatoryShear(Protocol):
         return out
 
     def summarize(self, stage_results):
-        return _shear_summary(self, stage_results, pressure=stage_results[0]["pressure_ext"])
+        return _shear_summary(self, stage_results)
 
     def should_stop(self, stage_results):
         return _flowed(self, stage_results)
@@ -133,7 +133,7 @@ class ShearRamp(Protocol):
         return out
 
     def summarize(self, stage_results):
-        return _shear_summary(self, stage_results, pressure=stage_results[0]["pressure_ext"])
+        return _shear_summary(self, stage_results)
 
     def should_stop(self, stage_results):
         return _flowed(self, stage_results)
@@ -151,9 +151,10 @@ def _flowed(proto, results):
     return None
 
 
-def _shear_summary(proto, results, pressure):
+def _shear_summary(proto, results):
     if len(results) < 2:
         return {"shear_steps": 0}
+    pressure = results[0]["pressure_ext"]
     eps, vol = strain_path(results, proto.params.component)
     dtau = np.array(proto._dtau[1:len(results)])
     k = detect_yield(dtau, eps, proto.params.yield_factor)
