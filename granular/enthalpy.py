@@ -158,7 +158,7 @@ class EnthalpyProblem:
         from .kernels.cell3 import geometry
 
         geo = geometry(np.ascontiguousarray(g))
-        if geo[3] <= 0:
+        if not geo[3] > 0 or not np.all(np.isfinite(g)):
             raise FloatingPointError(f"cell metric is not positive definite: {g.tolist()}")
         return geo
 
@@ -206,7 +206,12 @@ class EnthalpyProblem:
         return self._last
 
     def value_and_gradient(self, x: np.ndarray):
-        e = self._evaluate(x)
+        """``H(x)`` and ``∂H/∂x``; ``(inf, nan)`` where the cell is degenerate (the
+        optimizer then shortens its step)."""
+        try:
+            e = self._evaluate(x)
+        except FloatingPointError:
+            return np.inf, np.full(self.size, np.nan)
         return e["value"], e["gradient"].copy()
 
     def preconditioner(self, x: np.ndarray) -> np.ndarray:
@@ -330,6 +335,9 @@ class EnthalpyProblem:
         if ev.n_contacts == 0:
             force_res = np.inf if self.cell.n_variables else force_res
         density = self.state0.grain_volume / V
+        h0inv = np.linalg.inv(self.h0)
+        green = 0.5 * (h0inv.T @ e["g"] @ h0inv - np.eye(3))
+        cell_strain = float(np.max(np.linalg.eigvalsh(0.5 * (green + green.T))))
         return dict(
             force=float(force_res), torque=float(torque_res), stress=stress_res,
             enthalpy=float(e["value"]), energy=float(ev.energy), density=float(density),
@@ -337,6 +345,7 @@ class EnthalpyProblem:
             max_shear_ratio=float(0.5 * (lam[-1] - lam[0]) / self.pressure),
             n_contacts=int(ev.n_contacts), mean_contact_force=float(fc),
             asymmetry=float(np.max(np.abs(sigma - sigma.T)) / self.pressure),
+            cell_strain=cell_strain,
         )
 
     def check(self, x: np.ndarray) -> Check:

@@ -142,9 +142,16 @@ def execute(sim, out=None, progress=False, resume=False) -> RunResult:
                         ck["optimizer"] = snap()
                     save(False, problem.state(info.x), ck)
                 if conv.max_wall_time_s is not None and now - t_start > conv.max_wall_time_s:
+                    stop_reason[0] = f"wall time limit {conv.max_wall_time_s} s reached"
+                    return True
+                if res.get("cell_strain", 0.0) > spec.limits.max_cell_strain:
+                    stop_reason[0] = (f"the cell stretched by a principal strain of {res['cell_strain']:.3g} "
+                                      f"(> limits.max_cell_strain = {spec.limits.max_cell_strain}): the "
+                                      "packing flows, no equilibrium at this stress")
                     return True
                 return None
 
+            stop_reason = [None]
             kwargs = {}
             if opt_state is not None:
                 kwargs["resume"] = opt_state
@@ -152,6 +159,8 @@ def execute(sim, out=None, progress=False, resume=False) -> RunResult:
                                             max_iterations=conv.max_iterations, **kwargs)
             totals["iterations"] = base_iter + result.iterations
             totals["evaluations"] = base_eval + problem.evaluations
+            if stop_reason[0] and not result.converged:
+                result.message = stop_reason[0]
             summary_k = sim.stage_summary(problem, result.x, result)
             summary_k["label"] = stage.label
             state = problem.state(result.x)

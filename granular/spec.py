@@ -131,6 +131,9 @@ class LimitsSpec(Strict):
                                 "as a fraction of the smallest interaction radius.")
     rotation: float = Field(0.1, gt=0, le=1.0, description="Largest grain rotation per step (rad).")
     strain: float = Field(0.05, gt=0, le=0.5, description="Largest principal cell strain per step.")
+    max_cell_strain: float = Field(2.0, gt=0, description="Stop a minimization whose cell has "
+                                   "stretched by a larger principal Green strain since the stage "
+                                   "began (the packing flows: no equilibrium at this stress).")
 
 
 class OutputSpec(Strict):
