@@ -139,6 +139,7 @@ class EnthalpyProblem:
         self._stiffness = potential.stiffness_scale()
         self._mean_radius = float(np.mean(radii))
         self._min_radius = float(np.min(radii))
+        self._grain_volume = state.grain_volume
 
     def _slices(self):
         n3, r3 = 3 * self.n, 3 * self.n_rot
@@ -228,14 +229,15 @@ class EnthalpyProblem:
         e = self._evaluate(x)
         ev, g = e["ev"], e["g"]
         k0 = self._stiffness
+        gd = np.diag(g)
+        P = np.empty(self.size)
         if ev.grain_stiffness is not None and ev.n_contacts > 0:
-            kg = ev.grain_stiffness
-            kmean = float(kg[kg > 0].mean())
-            k = np.maximum(kg, 0.1 * kmean)
+            from .kernels.cell3 import floored_inverse_stiffness
+
+            k = floored_inverse_stiffness(ev.grain_stiffness, gd, P[self.sl_pos].reshape(self.n, 3))
         else:
             k = np.full(self.n, k0)
-        P = np.empty(self.size)
-        P[self.sl_pos] = (1.0 / (k[:, None] * np.diag(g)[None, :])).ravel()
+            P[self.sl_pos] = (1.0 / (k[:, None] * gd[None, :])).ravel()
         if self.n_rot:
             R = self.radii[self.oriented_index]
             P[self.sl_rot] = np.repeat(1.0 / (k[self.oriented_index] * R * R), 3)
@@ -313,43 +315,51 @@ class EnthalpyProblem:
         self.verlet.restore(snap["verlet"])
         self._last = None
 
-    def residuals(self, x: np.ndarray) -> dict:
-        """Dimensionless residuals and state figures at ``x``."""
+    def _core_residuals(self, e) -> dict:
+        """The convergence residuals and the few figures a progress line shows (cheap)."""
         from .kernels.cell3 import max_row_norm
 
-        e = self._evaluate(x)
-        ev, V, h = e["ev"], e["V"], e["h"]
-        sigma = ev.virial / V
-        p_int = float(np.trace(sigma) / 3.0)
-        sym = 0.5 * (sigma + sigma.T)
-        lam = np.linalg.eigvalsh(sym)
+        ev, V = e["ev"], e["V"]
         fc = ev.contact_force_sum / ev.n_contacts if ev.n_contacts else 0.0
         fmax = float(max_row_norm(ev.forces))
         force_res = fmax / fc if fc > 0 else (0.0 if fmax == 0 else np.inf)
         torque_res = 0.0
         if self.n_rot and ev.torques is not None:
-            tmax = float(max_row_norm(np.ascontiguousarray(ev.torques[self.oriented_index])))
+            tmax = float(max_row_norm(ev.torques))
             torque_res = tmax / (fc * self._mean_radius) if fc > 0 else (0.0 if tmax == 0 else np.inf)
         cres = self.cell.residuals(e["D"], e["g"], self.pressure)
         stress_res = float(cres.max()) if len(cres) else 0.0
         if ev.n_contacts == 0:
             force_res = np.inf if self.cell.n_variables else force_res
-        density = self.state0.grain_volume / V
+        W = ev.virial
+        p_int = (W[0, 0] + W[1, 1] + W[2, 2]) / (3.0 * V)
+        return dict(force=float(force_res), torque=float(torque_res), stress=stress_res,
+                    density=self._grain_volume / V, pressure_ratio=float(p_int / self.pressure),
+                    n_contacts=int(ev.n_contacts))
+
+    def residuals(self, x: np.ndarray) -> dict:
+        """Dimensionless residuals and state figures at ``x`` (everything the history holds)."""
+        e = self._evaluate(x)
+        ev, V = e["ev"], e["V"]
+        res = self._core_residuals(e)
+        sigma = ev.virial / V
+        lam = np.linalg.eigvalsh(0.5 * (sigma + sigma.T))
+        fc = ev.contact_force_sum / ev.n_contacts if ev.n_contacts else 0.0
         h0inv = np.linalg.inv(self.h0)
         green = 0.5 * (h0inv.T @ e["g"] @ h0inv - np.eye(3))
-        cell_strain = float(np.max(np.linalg.eigvalsh(0.5 * (green + green.T))))
-        return dict(
-            force=float(force_res), torque=float(torque_res), stress=stress_res,
-            enthalpy=float(e["value"]), energy=float(ev.energy), density=float(density),
-            volume=V, p_int=p_int, pressure_ratio=p_int / self.pressure,
+        res.update(
+            enthalpy=float(e["value"]), energy=float(ev.energy), volume=V,
+            p_int=float(np.trace(sigma) / 3.0),
             max_shear_ratio=float(0.5 * (lam[-1] - lam[0]) / self.pressure),
-            n_contacts=int(ev.n_contacts), mean_contact_force=float(fc),
+            mean_contact_force=float(fc),
             asymmetry=float(np.max(np.abs(sigma - sigma.T)) / self.pressure),
-            cell_strain=cell_strain,
-        )
+            cell_strain=float(np.max(np.linalg.eigvalsh(0.5 * (green + green.T)))))
+        return res
 
     def check(self, x: np.ndarray) -> Check:
-        res = self.residuals(x)
+        """Convergence test at ``x``: ``force``, ``torque`` and ``stress`` against the
+        tolerances (``Check.residuals`` holds the cheap figures; :meth:`residuals` all)."""
+        res = self._core_residuals(self._evaluate(x))
         tol = self.tolerances
         ok = (res["force"] <= tol.force and res["torque"] <= tol.force and res["stress"] <= tol.stress)
         return Check(bool(ok), res)

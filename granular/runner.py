@@ -23,6 +23,7 @@ class ProgressDisplay:
         self.total = total_stages
         self.bar = None
         self._n = 0
+        self._shown = 0.0
 
     def _open(self, stage: int, label: str):
         from tqdm import tqdm
@@ -35,6 +36,10 @@ class ProgressDisplay:
     def update(self, stage: int, label: str, iteration: int, res: dict):
         if self.bar is None:
             self._open(stage, label)
+        now = time.perf_counter()
+        if now - self._shown < 0.2:
+            return
+        self._shown = now
         self.bar.set_postfix_str(
             f"φ={res['density']:.5f} p_int/p={res['pressure_ratio']:.6f} "
             f"force={res['force']:.2e} stress={res['stress']:.2e} contacts={res['n_contacts']}",
@@ -43,6 +48,7 @@ class ProgressDisplay:
         self._n = iteration
 
     def next_stage(self):
+        self._shown = 0.0
         self.close()
 
     def close(self):
@@ -122,8 +128,10 @@ def execute(sim, out=None, progress=False, resume=False) -> RunResult:
                 totals["evaluations"] = base_eval + problem.evaluations
                 res = info.check.residuals
                 now = time.perf_counter()
-                if info.iteration % spec.output.history_interval == 0 or info.check.converged:
-                    row = dict(res, stage=k, iteration=it, evaluations=totals["evaluations"],
+                record = info.iteration % spec.output.history_interval == 0 or info.check.converged
+                if record:
+                    full = problem.residuals(info.x)
+                    row = dict(full, stage=k, iteration=it, evaluations=totals["evaluations"],
                                wall_time_s=now - t_start)
                     for c in HISTORY_COLUMNS:
                         history[c].append(row[c])
@@ -144,8 +152,8 @@ def execute(sim, out=None, progress=False, resume=False) -> RunResult:
                 if conv.max_wall_time_s is not None and now - t_start > conv.max_wall_time_s:
                     stop_reason[0] = f"wall time limit {conv.max_wall_time_s} s reached"
                     return True
-                if res.get("cell_strain", 0.0) > spec.limits.max_cell_strain:
-                    stop_reason[0] = (f"the cell stretched by a principal strain of {res['cell_strain']:.3g} "
+                if record and full["cell_strain"] > spec.limits.max_cell_strain:
+                    stop_reason[0] = (f"the cell stretched by a principal strain of {full['cell_strain']:.3g} "
                                       f"(> limits.max_cell_strain = {spec.limits.max_cell_strain}): the "
                                       "packing flows, no equilibrium at this stress")
                     return True

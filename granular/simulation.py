@@ -156,7 +156,8 @@ class Simulation:
             if len(c.i):
                 depth = float(np.mean(c.overlap if c.depth is None else c.depth))
             z = np.bincount(np.concatenate([c.i, c.j]), minlength=state.n_grains)
-            n_rattlers, z_mean = _rattlers(z, c, state.n_grains)
+            zmin = 7 if state.oriented.any() else 4
+            n_rattlers, z_mean = _rattlers(z, c, state.n_grains, zmin)
         except NotImplementedError:
             pass
         return {
@@ -179,14 +180,15 @@ def _pairs(problem, state):
     return pl.i, pl.j, pl.shift
 
 
-def _rattlers(z, contacts, n):
-    """Remove rattlers iteratively (fewer than d+1 = 4 contacts); mean Z of the rest."""
+def _rattlers(z, contacts, n, zmin=4):
+    """Remove rattlers iteratively (fewer than ``zmin`` contacts: d+1 = 4 for spheres,
+    7 for grains with orientations); mean Z of the rest."""
     alive = np.ones(n, dtype=bool)
     i, j = contacts.i, contacts.j
     while True:
         keep = alive[i] & alive[j]
         zc = np.bincount(np.concatenate([i[keep], j[keep]]), minlength=n)
-        new = alive & (zc >= 4)
+        new = alive & (zc >= zmin)
         if np.array_equal(new, alive):
             break
         alive = new

@@ -21,6 +21,10 @@ from .._plugin import Parameters
 from .base import METRIC_INDEX, Cell
 
 _NAMES = ("xx", "yy", "zz", "yz", "xz", "xy")
+_ROWS = np.array([a for a, _ in METRIC_INDEX])
+_COLS = np.array([b for _, b in METRIC_INDEX])
+_WEIGHTS = np.array([1.0 if a == b else 2.0 for a, b in METRIC_INDEX])
+_EYE = np.eye(3)
 
 
 def _entry_weight(a: int, b: int) -> float:
@@ -123,17 +127,18 @@ class VariableCell(Cell):
     @staticmethod
     def _sym(x):
         e = np.empty((3, 3))
-        for v, (a, b) in zip(x, METRIC_INDEX):
-            e[a, b] = e[b, a] = v
+        e[_ROWS, _COLS] = x
+        e[_COLS, _ROWS] = x
         return e
 
     def variables(self, g):
         hinv = np.linalg.inv(self._hr)
         e = 0.5 * (hinv @ g @ hinv - np.eye(3))
-        return np.array([e[a, b] for a, b in METRIC_INDEX])
+        return e[_ROWS, _COLS].copy()
 
     def metric(self, xc):
-        g = self._hr @ (np.eye(3) + 2.0 * self._sym(xc)) @ self._hr
+        hr = self._hr
+        g = hr @ (_EYE + 2.0 * self._sym(xc)) @ hr
         return 0.5 * (g + g.T)
 
     def direction(self, dxc):
@@ -141,19 +146,19 @@ class VariableCell(Cell):
 
     def gradient(self, D):
         A = 2.0 * self._hr @ D @ self._hr
-        return np.array([_entry_weight(a, b) * A[a, b] for a, b in METRIC_INDEX])
+        return _WEIGHTS * A[_ROWS, _COLS]
 
     def residuals(self, D, g, pressure):
         V = np.sqrt(np.linalg.det(g))
         A = self._hr @ D @ self._hr
         B = self._hr @ np.linalg.inv(g) @ self._hr
-        return np.array([abs(A[a, b]) / (0.5 * pressure * V * np.sqrt(B[a, a] * B[b, b]))
-                         for a, b in METRIC_INDEX])
+        d = np.diag(B)
+        return np.abs(A[_ROWS, _COLS]) / (0.5 * pressure * V * np.sqrt(d[_ROWS] * d[_COLS]))
 
     def curvature(self, g, bulk_stiffness):
         B = self._hr @ np.linalg.inv(g) @ self._hr  # (I + 2ε)⁻¹, ≈ I near the reference
-        return np.array([_entry_weight(a, b) * bulk_stiffness * B[a, a] * B[b, b]
-                         for a, b in METRIC_INDEX])
+        d = np.diag(B)
+        return _WEIGHTS * bulk_stiffness * d[_ROWS] * d[_COLS]
 
     def rebase(self, xc):
         if np.max(np.abs(xc)) <= self.params.rebase_strain:

@@ -91,3 +91,24 @@ def verlet_still_valid(s, s0, h, h0inv, reach, margin):
         if v > m:
             m = v
     return stretch * (reach + margin) - 2.0 * np.sqrt(m) >= reach
+
+
+@jit
+def floored_inverse_stiffness(stiffness, gdiag, out):
+    """``out[i, a] = 1/(k_i g_aa)`` with ``k_i`` floored at a tenth of the mean of the
+    positive stiffnesses; returns the floored ``k`` (N,)."""
+    n = stiffness.shape[0]
+    tot = 0.0
+    cnt = 0
+    for i in range(n):
+        if stiffness[i] > 0.0:
+            tot += stiffness[i]
+            cnt += 1
+    floor = 0.1 * tot / cnt if cnt else 1.0
+    k = np.empty(n)
+    for i in range(n):
+        ki = stiffness[i] if stiffness[i] > floor else floor
+        k[i] = ki
+        for a in range(3):
+            out[i, a] = 1.0 / (ki * gdiag[a])
+    return k
