@@ -26,6 +26,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from .broadphase.base import VerletList
+from .kernels.cell3 import (floored_inverse_stiffness, geometry, max_displacement, max_row_norm,
+                            metric_derivative, spectral_radius_sym)
+from .kernels.rotation import compose_rotvec, rotvec_gradient
 from .optimizers.base import Check
 from .state import State, symmetric_sqrt
 
@@ -156,8 +159,6 @@ class EnthalpyProblem:
         return s, omega, g, self._geometry(g)[0]
 
     def _geometry(self, g):
-        from .kernels.cell3 import geometry
-
         geo = geometry(np.ascontiguousarray(g))
         if not geo[3] > 0 or not np.all(np.isfinite(g)):
             raise FloatingPointError(f"cell metric is not positive definite: {g.tolist()}")
@@ -166,8 +167,6 @@ class EnthalpyProblem:
     def orientations(self, omega: np.ndarray) -> np.ndarray | None:
         if not self.n_rot:
             return self.q_full
-        from .kernels.rotation import compose_rotvec
-
         q = self.q_full.copy()
         q[self.oriented_index] = compose_rotvec(np.ascontiguousarray(omega), self.q_ref)
         return q
@@ -179,11 +178,11 @@ class EnthalpyProblem:
 
     # -- the Problem protocol ---------------------------------------------
     def _evaluate(self, x: np.ndarray):
+        # Optimizers call preconditioner/max_step/check with the very array they had
+        # evaluated (arrays handed to the problem are never mutated afterwards).
         last = self._last
-        if last is not None and np.array_equal(last["x"], x):
+        if last is not None and (last["xref"] is x or np.array_equal(last["x"], x)):
             return last
-        from .kernels.cell3 import metric_derivative
-
         s = np.ascontiguousarray(x[self.sl_pos].reshape(self.n, 3))
         omega = x[self.sl_rot].reshape(self.n_rot, 3)
         g = self.cell.metric(x[self.sl_cell])
@@ -196,14 +195,13 @@ class EnthalpyProblem:
         grad = np.empty(self.size)
         grad[self.sl_pos] = (-(ev.forces @ h)).ravel()
         if self.n_rot:
-            from .kernels.rotation import rotvec_gradient
-
             grad[self.sl_rot] = rotvec_gradient(np.ascontiguousarray(omega),
                                                 np.ascontiguousarray(-ev.torques[self.oriented_index])).ravel()
         D = metric_derivative(lam, Q, hinv, np.ascontiguousarray(ev.virial), self.pressure, V, ginv, self.T)
         grad[self.sl_cell] = self.cell.gradient(D)
         self.evaluations += 1
-        self._last = dict(x=x.copy(), value=H, gradient=grad, ev=ev, D=D, g=g, h=h, hinv=hinv, V=V)
+        self._last = dict(x=x.copy(), xref=x, value=H, gradient=grad, ev=ev, D=D, g=g, h=h, hinv=hinv,
+                          ginv=ginv, V=V)
         return self._last
 
     def value_and_gradient(self, x: np.ndarray):
@@ -232,8 +230,6 @@ class EnthalpyProblem:
         gd = np.diag(g)
         P = np.empty(self.size)
         if ev.grain_stiffness is not None and ev.n_contacts > 0:
-            from .kernels.cell3 import floored_inverse_stiffness
-
             k = floored_inverse_stiffness(ev.grain_stiffness, gd, P[self.sl_pos].reshape(self.n, 3))
         else:
             k = np.full(self.n, k0)
@@ -245,12 +241,10 @@ class EnthalpyProblem:
             static = self.n * k0 * (2.0 * self._mean_radius) ** 2 / 5.0
             bulk = ev.bulk_stiffness / 5.0 if ev.bulk_stiffness else 0.0
             bulk = max(bulk, 1e-2 * static)
-            P[self.sl_cell] = 1.0 / self.cell.curvature(g, bulk)
+            P[self.sl_cell] = 1.0 / self.cell.curvature(g, bulk, ginv=e["ginv"])
         return P
 
     def max_step(self, x: np.ndarray, direction: np.ndarray) -> float:
-        from .kernels.cell3 import max_displacement, max_row_norm
-
         e = self._evaluate(x)
         h, hinv = e["h"], e["hinv"]
         alpha = np.inf
@@ -264,8 +258,7 @@ class EnthalpyProblem:
                 alpha = min(alpha, self.limits.rotation / wmax)
         if self.cell.n_variables:
             dg = self.cell.direction(direction[self.sl_cell])
-            e = 0.5 * hinv @ dg @ hinv
-            emax = float(np.max(np.abs(np.linalg.eigvalsh(0.5 * (e + e.T)))))
+            emax = float(spectral_radius_sym(0.5 * hinv @ dg @ hinv))
             if emax > 0:
                 alpha = min(alpha, self.limits.strain / emax)
         return alpha
@@ -317,8 +310,6 @@ class EnthalpyProblem:
 
     def _core_residuals(self, e) -> dict:
         """The convergence residuals and the few figures a progress line shows (cheap)."""
-        from .kernels.cell3 import max_row_norm
-
         ev, V = e["ev"], e["V"]
         fc = ev.contact_force_sum / ev.n_contacts if ev.n_contacts else 0.0
         fmax = float(max_row_norm(ev.forces))
@@ -327,7 +318,7 @@ class EnthalpyProblem:
         if self.n_rot and ev.torques is not None:
             tmax = float(max_row_norm(ev.torques))
             torque_res = tmax / (fc * self._mean_radius) if fc > 0 else (0.0 if tmax == 0 else np.inf)
-        cres = self.cell.residuals(e["D"], e["g"], self.pressure)
+        cres = self.cell.residuals(e["D"], e["g"], self.pressure, ginv=e["ginv"], volume=V)
         stress_res = float(cres.max()) if len(cres) else 0.0
         if ev.n_contacts == 0:
             force_res = np.inf if self.cell.n_variables else force_res
@@ -359,7 +350,25 @@ class EnthalpyProblem:
     def check(self, x: np.ndarray) -> Check:
         """Convergence test at ``x``: ``force``, ``torque`` and ``stress`` against the
         tolerances (``Check.residuals`` holds the cheap figures; :meth:`residuals` all)."""
-        res = self._core_residuals(self._evaluate(x))
+        e = self._evaluate(x)
+        res = self._core_residuals(e)
         tol = self.tolerances
         ok = (res["force"] <= tol.force and res["torque"] <= tol.force and res["stress"] <= tol.stress)
+        if ok:
+            n_coincident = self.coincident_pairs(x)
+            if n_coincident:
+                # A symmetric stationary point (zero force by symmetry, a maximum of the pair
+                # energy), not an equilibrium: refuse to call it converged.
+                res["coincident_pairs"] = n_coincident
+                ok = False
         return Check(bool(ok), res)
+
+    def coincident_pairs(self, x: np.ndarray) -> int:
+        """Number of candidate pairs whose centroids coincide (to 1e-9 of the smallest radius)."""
+        e = self._evaluate(x)
+        pl = self.verlet.pairs
+        if pl is None or not len(pl):
+            return 0
+        s = x[self.sl_pos].reshape(self.n, 3)
+        d = (s[pl.j] - s[pl.i] + pl.shift) @ e["h"].T
+        return int(np.count_nonzero(np.einsum("ij,ij->i", d, d) <= (1e-9 * self._min_radius) ** 2))

@@ -147,8 +147,8 @@ class Simulation:
     def stage_summary(self, problem: EnthalpyProblem, x: np.ndarray, result) -> dict:
         res = problem.residuals(x)
         state = problem.state(x)
-        depth = np.nan
-        z_mean = np.nan
+        depth = 0.0  # no contacts: no overlap
+        z_mean = 0.0
         n_rattlers = 0
         try:
             c = self.potential.contacts(state.positions, state.orientations, state.cell,

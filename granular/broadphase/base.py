@@ -86,6 +86,9 @@ def perpendicular_widths(cell: np.ndarray) -> np.ndarray:
     return 1.0 / np.linalg.norm(inv, axis=1)
 
 
+_verlet_still_valid = None  # the numba kernel, imported on first use (validation stays light)
+
+
 class VerletList:
     """A pair list with a skin, rebuilt only when needed.
 
@@ -119,9 +122,11 @@ class VerletList:
     def _still_valid(self, fractional: np.ndarray, cell: np.ndarray) -> bool:
         if fractional.shape != self._s0.shape:
             return False
-        from ..kernels.cell3 import verlet_still_valid
-
-        return bool(verlet_still_valid(np.ascontiguousarray(fractional), self._s0,
+        global _verlet_still_valid
+        if _verlet_still_valid is None:
+            from ..kernels.cell3 import verlet_still_valid as _v
+            _verlet_still_valid = _v
+        return bool(_verlet_still_valid(np.ascontiguousarray(fractional), self._s0,
                                        np.ascontiguousarray(cell), self._h0inv, self.reach, self.margin))
 
     def invalidate(self) -> None:

@@ -60,12 +60,12 @@ class Cell(Plugin, ABC):
         """The metric change ``δg`` (3, 3) of a change ``dxc`` of the variables."""
 
     @abstractmethod
-    def residuals(self, D: np.ndarray, g: np.ndarray, pressure: float) -> np.ndarray:
+    def residuals(self, D: np.ndarray, g: np.ndarray, pressure: float, ginv=None, volume=None) -> np.ndarray:
         """Dimensionless residual of each free variable: ``|∂H/∂x|`` over the size
         of the pressure term's derivative, so that for a cubic cell the entries are
         ``|σ_net,ij| / p`` (variable cell) or ``|p_int/p - 1|`` (fixed shape)."""
 
     @abstractmethod
-    def curvature(self, g: np.ndarray, bulk_stiffness: float) -> np.ndarray:
+    def curvature(self, g: np.ndarray, bulk_stiffness: float, ginv=None) -> np.ndarray:
         """Estimated ``∂²H/∂x_c²`` (for the diagonal preconditioner), shape
         (n_variables,).  ``bulk_stiffness`` ≈ ``V·C``, ``C`` an elastic modulus."""

@@ -77,16 +77,16 @@ class MaskedCell(Cell):
             dg[a, b] = dg[b, a] = v
         return dg
 
-    def residuals(self, D, g, pressure):
-        V = np.sqrt(np.linalg.det(g))
-        ginv = np.linalg.inv(g)
+    def residuals(self, D, g, pressure, ginv=None, volume=None):
+        V = np.sqrt(np.linalg.det(g)) if volume is None else volume
+        ginv = np.linalg.inv(g) if ginv is None else ginv
         out = []
         for a, b in self._index:
             scale = 0.5 * pressure * V * np.sqrt(ginv[a, a] * ginv[b, b])
             out.append(abs(D[a, b]) / scale)
         return np.array(out)
 
-    def curvature(self, g, bulk_stiffness):
+    def curvature(self, g, bulk_stiffness, ginv=None):
         return np.array([_entry_weight(a, b) ** 2 * bulk_stiffness / (4.0 * g[a, a] * g[b, b])
                          for a, b in self._index])
 
@@ -148,15 +148,15 @@ class VariableCell(Cell):
         A = 2.0 * self._hr @ D @ self._hr
         return _WEIGHTS * A[_ROWS, _COLS]
 
-    def residuals(self, D, g, pressure):
-        V = np.sqrt(np.linalg.det(g))
+    def residuals(self, D, g, pressure, ginv=None, volume=None):
+        V = np.sqrt(np.linalg.det(g)) if volume is None else volume
         A = self._hr @ D @ self._hr
-        B = self._hr @ np.linalg.inv(g) @ self._hr
+        B = self._hr @ (np.linalg.inv(g) if ginv is None else ginv) @ self._hr
         d = np.diag(B)
         return np.abs(A[_ROWS, _COLS]) / (0.5 * pressure * V * np.sqrt(d[_ROWS] * d[_COLS]))
 
-    def curvature(self, g, bulk_stiffness):
-        B = self._hr @ np.linalg.inv(g) @ self._hr  # (I + 2ε)⁻¹, ≈ I near the reference
+    def curvature(self, g, bulk_stiffness, ginv=None):
+        B = self._hr @ (np.linalg.inv(g) if ginv is None else ginv) @ self._hr  # (I + 2ε)⁻¹
         d = np.diag(B)
         return _WEIGHTS * bulk_stiffness * d[_ROWS] * d[_COLS]
 
@@ -192,12 +192,12 @@ class FixedShapeCell(Cell):
     def direction(self, dxc):
         return dxc[0] * self.g_ref
 
-    def residuals(self, D, g, pressure):
-        V = np.sqrt(np.linalg.det(g))
+    def residuals(self, D, g, pressure, ginv=None, volume=None):
+        V = np.sqrt(np.linalg.det(g)) if volume is None else volume
         c = np.trace(g) / np.trace(self.g_ref)
         return np.array([abs(np.sum(D * self.g_ref)) / (1.5 * pressure * V / c)])
 
-    def curvature(self, g, bulk_stiffness):
+    def curvature(self, g, bulk_stiffness, ginv=None):
         c = np.trace(g) / np.trace(self.g_ref)
         return np.array([9.0 * bulk_stiffness / (4.0 * c * c)])
 
@@ -227,8 +227,8 @@ class FixedCell(Cell):
     def direction(self, dxc):
         return np.zeros((3, 3))
 
-    def residuals(self, D, g, pressure):
+    def residuals(self, D, g, pressure, ginv=None, volume=None):
         return np.zeros(0)
 
-    def curvature(self, g, bulk_stiffness):
+    def curvature(self, g, bulk_stiffness, ginv=None):
         return np.zeros(0)

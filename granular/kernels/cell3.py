@@ -112,3 +112,11 @@ def floored_inverse_stiffness(stiffness, gdiag, out):
         for a in range(3):
             out[i, a] = 1.0 / (ki * gdiag[a])
     return k
+
+
+@jit
+def spectral_radius_sym(a):
+    """Largest |eigenvalue| of the symmetric part of a 3×3 matrix."""
+    s = 0.5 * (a + a.T)
+    ev = np.linalg.eigvalsh(s)
+    return max(abs(ev[0]), abs(ev[2]))

@@ -8,10 +8,7 @@ from .._numba import jit
 
 @jit
 def _dot(a, b):
-    s = 0.0
-    for k in range(a.shape[0]):
-        s += a[k] * b[k]
-    return s
+    return np.dot(a, b)
 
 
 @jit

@@ -61,6 +61,9 @@ class LBFGSParams(OptimizerParams):
         return self
 
 
+_two_loop = None  # numba kernel, imported on first use
+
+
 class _Memory:
     """Circular store of the latest ``m`` curvature pairs, as ``(m, n)`` arrays."""
 
@@ -92,10 +95,12 @@ class _Memory:
 
     def direction(self, g: np.ndarray, D: np.ndarray) -> np.ndarray:
         """``-H·g`` by the two-loop recursion with ``H0 = γ·D``."""
-        from ..kernels.lbfgs import two_loop
-
+        global _two_loop
+        if _two_loop is None:
+            from ..kernels.lbfgs import two_loop as _t
+            _two_loop = _t
         slots = np.array(self.order(), dtype=np.int64)
-        return two_loop(self.S, self.Y, self.rho, slots, g, D)
+        return _two_loop(self.S, self.Y, self.rho, slots, g, D)
 
 
 class _Trial:

@@ -35,12 +35,14 @@ class HarmonicSpheres(Potential):
         for s in shapes:
             if not self.supports(s):
                 raise ValueError(f"the harmonic potential acts between spheres; got {s.kind!r}")
+        from ..kernels.spheres import harmonic_pairs
+
+        self._kernel = harmonic_pairs
         diam = np.array([s.diameter for s in shapes], dtype=float)
         self._diameters = np.ascontiguousarray(diam[np.asarray(species)])
 
     def evaluate(self, positions, orientations, cell, pair_i, pair_j, pair_shift) -> Evaluation:
-        from ..kernels.spheres import harmonic_pairs
-
+        harmonic_pairs = self._kernel
         n = positions.shape[0]
         forces = np.zeros((n, 3))
         virial = np.zeros((3, 3))
