@@ -73,3 +73,16 @@ def test_analyze_stores_results(tmp_path):
         assert f.attrs["complete"]
     bad = subprocess.run(cli + ["analyze", str(out), "no-such-analysis"], capture_output=True, text=True)
     assert bad.returncode == 2 and "no-such-analysis" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_analyze_refuses_truncated_and_foreign_files(tmp_path):
+    cli = [sys.executable, "-m", "granular.cli"]
+    foreign = tmp_path / "foreign.h5"
+    with h5py.File(foreign, "w") as f:
+        f["x"] = np.arange(3)
+    truncated = tmp_path / "truncated.h5"
+    truncated.write_bytes(b"\x89HDF\r\n\x1a\n" + b"\0" * 100)
+    for path in (foreign, truncated, tmp_path / "missing.h5"):
+        p = subprocess.run(cli + ["analyze", str(path), "stress"], capture_output=True, text=True)
+        assert p.returncode == 2, (path, p.stderr)
+        assert str(path.name) in p.stderr and "Traceback" not in p.stderr
