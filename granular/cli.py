@@ -147,7 +147,22 @@ def build_parser() -> argparse.ArgumentParser:
     pl.set_defaults(func=cmd_plugins)
     sc = sub.add_parser("schema", help="print the JSON Schema of a run spec")
     sc.set_defaults(func=cmd_schema)
+    # Commands that live in their own modules (sweeps, export, rendering): each module
+    # offers `register(subparsers)`; importing it must stay cheap (no heavy imports).
+    from importlib import import_module
+
+    for name in _COMMAND_MODULES:
+        try:
+            mod = import_module(name)
+        except ModuleNotFoundError as exc:
+            if exc.name == name:
+                continue
+            raise
+        mod.register(sub)
     return p
+
+
+_COMMAND_MODULES = ("granular.sweep.cli", "granular.export.cli")
 
 
 def main(argv=None) -> int:
