@@ -155,7 +155,7 @@ def build_parser() -> argparse.ArgumentParser:
         try:
             mod = import_module(name)
         except ModuleNotFoundError as exc:
-            if exc.name == name:
+            if exc.name and name.startswith(exc.name):
                 continue
             raise
         mod.register(sub)
