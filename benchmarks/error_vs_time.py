@@ -244,7 +244,7 @@ def describe(rec: dict) -> str:
     s = rec.get("summary", {})
     if s.get("converged"):
         return "converged"
-    return (s.get("message") or s.get("outcome") or "?").replace("|", "/")[:120]
+    return (s.get("message") or s.get("outcome") or "?").replace("|", "/")
 
 
 def scene_rows(scene: str, labels: list[str], derive: bool = True):
@@ -264,6 +264,8 @@ def scene_rows(scene: str, labels: list[str], derive: bool = True):
             for lv in LEVELS:
                 idx = np.nonzero(c["err"] <= lv)[0]
                 row[lv] = (float(c["t"][idx[0]]), int(c["ev"][idx[0]])) if len(idx) else None
+                if lv == LEVELS[0]:
+                    row["self6"] = abs(float(c["phi"][idx[0]] - c["phi"][-1])) if len(idx) else None
             row.update(final_err=float(c["err"][-1]), phi=float(c["phi"][-1]), t_end=float(c["t"][-1]),
                        ev_end=int(c["ev"][-1]), it_end=int(c["it"][-1]), p_err=float(c["p_err"][-1]),
                        shear=float(c["shear"][-1]), force=float(c["force"][-1]),
@@ -287,19 +289,19 @@ def markdown(scenes: list[str], settings: dict, derive: bool = True) -> str:
         out.append("Time [s] / evaluations to first reach max(force, torque, stress) ≤ level "
                    "(— never), and the final state:\n")
         out.append("| setting | optimizer | ≤1e-6 | ≤1e-8 | ≤1e-10 | final error | final φ | "
-                   "\\|φ − φ_ref\\| | run end [s] / evals | outcome |")
-        out.append("|---|---|---|---|---|---|---|---|---|---|")
+                   "\\|φ − φ_ref\\| | \\|φ(1e-6) − φ_final\\| | run end [s] / evals | outcome |")
+        out.append("|---|---|---|---|---|---|---|---|---|---|---|")
         for r in rows:
             opt = json.dumps({k: v for k, v in r["optimizer"].items() if k in ("kind", "memory", "precondition")
                               and not (k == "precondition" and v)}).replace('"', "")
             cells = [r["label"] + (" ¹" if r["derived"] else ""), f"`{opt}`"]
             if "final_err" not in r:
-                cells += ["—"] * 7 + [r["status"]]
+                cells += ["—"] * 8 + [r["status"]]
             else:
                 for lv in LEVELS:
                     v = r.get(lv)
                     cells.append("—" if v is None else f"{v[0]:.1f} / {v[1]}")
-                cells += [_fmt_e(r["final_err"]), f"{r['phi']:.8f}", _fmt_e(r["dphi_ref"]),
+                cells += [_fmt_e(r["final_err"]), f"{r['phi']:.8f}", _fmt_e(r["dphi_ref"]), _fmt_e(r.get("self6")),
                           f"{r['t_end']:.1f} / {r['ev_end']}", r["status"] + (" (NaN seen)" if r["nan"] else "")]
             out.append("| " + " | ".join(cells) + " |")
         out.append("")

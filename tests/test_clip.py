@@ -384,7 +384,8 @@ def test_no_nan_at_exact_degeneracies_in_pair_loop():
                                  sp["gvmap"], sp["gnbr"], sp["gflab"], np.array([1.0]), np.array([c.circumradius]),
                                  np.zeros(5, np.int64), pos, ori, np.eye(3) * 10, pi, pj,
                                  np.zeros((6, 3)), 1.0)
-    e, f, tq, w, nc, fs, pv, pf, nover = out
+    e, f, tq, w, nc, fs, pv, pf, nover, stiff, bulk = out
+    assert np.isfinite(stiff).all() and bulk >= 0.0
     assert nover == 0 and nc == 1
     assert e == pytest.approx(0.25)
     assert np.isfinite(f).all() and np.isfinite(tq).all() and np.isfinite(w).all()

@@ -808,9 +808,11 @@ def overlap_pair_loop(voff, verts, foff, normals, offsets, goff, gvmap, gnbr, gf
     virial = np.zeros((3, 3))
     pair_volume = np.zeros(m)
     pair_force = np.zeros((m, 3))
+    stiffness = np.zeros(n)
     energy = 0.0
     ncont = 0
     fsum = 0.0
+    bulk = 0.0
     nover = 0
     for k in range(m):
         i = pair_i[k]
@@ -876,4 +878,9 @@ def overlap_pair_loop(voff, verts, foff, normals, offsets, goff, gvmap, gnbr, gf
         pair_force[k, 2] = fz
         ncont += 1
         fsum += np.sqrt(fx * fx + fy * fy + fz * fz)
-    return energy, forces, torques, virial, ncont, fsum, pair_volume, pair_force, nover
+        # Gauss-Newton normal stiffness ½ Y |∂V/∂t|² / V_p (for the preconditioner only)
+        kc = 0.5 * modulus * (res[1] * res[1] + res[2] * res[2] + res[3] * res[3]) / vp
+        stiffness[i] += kc
+        stiffness[j] += kc
+        bulk += kc * (dx * dx + dy * dy + dz * dz)
+    return energy, forces, torques, virial, ncont, fsum, pair_volume, pair_force, nover, stiffness, bulk

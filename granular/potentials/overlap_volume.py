@@ -86,23 +86,11 @@ class OverlapVolume(Potential):
         return out
 
     def evaluate(self, positions, orientations, cell, pair_i, pair_j, pair_shift) -> Evaluation:
-        e, forces, torques, virial, nc, fsum, vol, pf, _ = self._run(positions, orientations, cell,
-                                                                     pair_i, pair_j, pair_shift)
-        # Gauss-Newton contact stiffness ½ Y |∇V|² / V_p, with |∇V| = 2 V_p |F| / (Y V):
-        # k = 2 V_p |F|² / (Y V²), for the preconditioner only.
-        n = forces.shape[0]
-        m = vol > 0.0
-        stiffness = np.zeros(n)
-        bulk = 0.0
-        if m.any():
-            vp = 0.5 * (self._volume[self._species[pair_i[m]]] + self._volume[self._species[pair_j[m]]])
-            f2 = np.einsum("ij,ij->i", pf[m], pf[m])
-            k = 2.0 * vp * f2 / (self.params.modulus * vol[m] ** 2)
-            np.add.at(stiffness, pair_i[m], k)
-            np.add.at(stiffness, pair_j[m], k)
-            d = positions[pair_j[m]] - positions[pair_i[m]] + pair_shift[m] @ cell.T
-            bulk = float(np.sum(k * np.einsum("ij,ij->i", d, d)))
-        return Evaluation(float(e), forces, torques, virial, int(nc), float(fsum), stiffness, bulk)
+        e, forces, torques, virial, nc, fsum, _, _, _, stiffness, bulk = self._run(
+            positions, orientations, cell, pair_i, pair_j, pair_shift)
+        # stiffness: Σ over each grain's contacts of the Gauss-Newton normal stiffness
+        # ½ Y |∂V/∂t|² / V_p; bulk: Σ_k k_k |d_k|² (both for the preconditioner only).
+        return Evaluation(float(e), forces, torques, virial, int(nc), float(fsum), stiffness, float(bulk))
 
     def contacts(self, positions, orientations, cell, pair_i, pair_j, pair_shift) -> Contacts:
         out = self._run(positions, orientations, cell, pair_i, pair_j, pair_shift)

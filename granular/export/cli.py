@@ -1,0 +1,65 @@
+"""``granular export`` and ``granular render`` (registered by ``granular.cli``).
+
+Importing this module is cheap: gsd, matplotlib, h5py and NumPy load inside the
+handlers only.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+_SUFFIX = {".gsd": "gsd", ".xyz": "xyz", ".extxyz": "xyz"}
+
+
+def cmd_export(args) -> int:
+    fmt = args.format
+    if fmt is None:
+        fmt = _SUFFIX.get(Path(args.out).suffix.lower()) if args.out else None
+        if fmt is None:
+            raise ValueError("export: give --format gsd|xyz (or an --out ending in .gsd or .xyz)")
+    if fmt == "gsd":
+        from .gsd import export_gsd
+
+        res = export_gsd(args.run, args.out, frames=args.frames)
+        Lx, Ly, Lz, xy, xz, yz = (float(v) for v in res["box"])
+        print(f"{args.run} → {res['out']}: GSD, 1 frame, {res['n_grains']} grains, types "
+              f"{', '.join(res['types'])}, box Lx={Lx:.6g} Ly={Ly:.6g} Lz={Lz:.6g} "
+              f"xy={xy:.6g} xz={xz:.6g} yz={yz:.6g}")
+    else:
+        from .xyz import export_xyz
+
+        res = export_xyz(args.run, args.out, frames=args.frames)
+        print(f"{args.run} → {res['out']}: extended XYZ, 1 frame, {res['n_grains']} grains, "
+              f"types {', '.join(res['types'])}")
+    return 0
+
+
+def cmd_render(args) -> int:
+    from .render import render_run
+
+    res = render_run(args.run, args.out, color=args.color, size=args.size, dpi=args.dpi)
+    print(f"{args.run} → {res['out']}: {res['n_grains']} grains, {res['n_faces']} faces, "
+          f"{res['total_seconds']:.1f} s")
+    return 0
+
+
+def register(sub) -> None:
+    """Add the ``export`` and ``render`` subcommands to ``granular``'s subparsers."""
+    e = sub.add_parser("export", help="write a run's final state as GSD (HOOMD, OVITO, freud) "
+                                      "or extended XYZ (ASE, OVITO)")
+    e.add_argument("run", metavar="RUN.h5")
+    e.add_argument("--format", choices=("gsd", "xyz"),
+                   help="output format (default: from the --out suffix)")
+    e.add_argument("--out", metavar="FILE", help="output file (default: RUN with .gsd/.xyz)")
+    e.add_argument("--frames", choices=("final", "stages"), default="final",
+                   help="'final' (default): the final state; 'stages' is refused, run files "
+                        "(format 1) store no per-stage states")
+    e.set_defaults(func=cmd_export)
+    r = sub.add_parser("render", help="draw a run's final state to a picture (matplotlib, headless)")
+    r.add_argument("run", metavar="RUN.h5")
+    r.add_argument("--out", required=True, metavar="PIC.png")
+    r.add_argument("--color", default="species",
+                   help="species (default), cluster (face-contact clusters) or a per-grain "
+                        "dataset, e.g. face-contacts/z_ff")
+    r.add_argument("--size", type=float, default=8.0, help="figure size in inches (square)")
+    r.add_argument("--dpi", type=int, default=150)
+    r.set_defaults(func=cmd_render)

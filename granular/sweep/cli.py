@@ -1,0 +1,148 @@
+"""``granular sweep SWEEP.json --out DIR``: the command line of sweeps.
+
+``register(subparsers)`` adds the ``sweep`` command to granular's CLI.  This
+module imports nothing heavy: Dask loads inside the handler, and only when
+there are points to run.
+
+Exit codes: 0 every point converged (or, with ``--dry-run``, the sweep is
+valid); 1 some point did not converge or failed; 2 bad input (spec, folder,
+arguments, an unreachable scheduler).
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+
+HELP = "run an ensemble of run specs on Dask (one HDF5 file per point, a summary table)"
+
+
+def register(sub) -> None:
+    """Add the ``sweep`` subcommand to granular's subparsers."""
+    s = sub.add_parser("sweep", help=HELP, description=HELP + ". Re-running skips the points done "
+                       "and resumes the unfinished ones.")
+    s.add_argument("spec", metavar="SWEEP.json", help="sweep spec: a base run spec and the axes to vary")
+    s.add_argument("--out", required=True, metavar="DIR", help="folder for DIR/<point>.h5 and DIR/summary.csv")
+    s.add_argument("--scheduler", metavar="ADDRESS",
+                   help="run on an existing Dask cluster (e.g. tcp://host:8786 or one from dask-jobqueue) "
+                        "instead of a LocalCluster")
+    s.add_argument("--workers", type=int, metavar="N",
+                   help="LocalCluster worker processes (default: one per core, single-threaded)")
+    s.add_argument("--retries", type=int, metavar="K", help="times Dask retries a point that raised "
+                   "(default: the spec's 'retries', 2)")
+    s.add_argument("--dry-run", action="store_true", help="list the points, what would run and an "
+                   "estimated cost; run nothing")
+    s.add_argument("--summary-only", action="store_true",
+                   help="rebuild DIR/summary.csv from the files; run nothing")
+    s.add_argument("--json", action="store_true", help="print the result as one JSON line (last line)")
+    s.add_argument("--quiet", action="store_true", help="no progress display")
+    s.set_defaults(func=cmd_sweep)
+
+
+def _clean(v):
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    if hasattr(v, "item") and not isinstance(v, (list, dict, str)):
+        return _clean(v.item())
+    return v
+
+
+def _records(table) -> list[dict]:
+    if hasattr(table, "to_dict"):
+        import pandas as pd
+
+        rows = table.astype(object).where(pd.notna(table), None).to_dict(orient="records")
+    else:
+        rows = list(table)
+    return [{k: _clean(v) for k, v in r.items()} for r in rows]
+
+
+def _cpu_count() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):  # pragma: no cover
+        return os.cpu_count() or 1
+
+
+def _fmt(v, spec=".6g"):
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "-"
+    return format(v, spec) if isinstance(v, float) else str(v)
+
+
+def _print_rows(rows, columns):
+    widths = {c: max(len(c), *(len(_fmt(r.get(c))) for r in rows)) for c in columns}
+    print("  ".join(c.ljust(widths[c]) for c in columns))
+    for r in rows:
+        print("  ".join(_fmt(r.get(c)).ljust(widths[c]) for c in columns))
+
+
+def _varied(points) -> list[str]:
+    cols: list[str] = []
+    for p in points:
+        cols += [k for k in p.params if k not in cols]
+    return cols
+
+
+def cmd_sweep(args) -> int:
+    from . import run as sweep_run
+    from .spec import load_sweep
+
+    if args.workers is not None and args.workers < 1:
+        raise ValueError("--workers: must be at least 1")
+    if args.retries is not None and args.retries < 0:
+        raise ValueError("--retries: must be at least 0")
+    if args.scheduler and args.workers:
+        raise ValueError("--workers: sizes a LocalCluster; with --scheduler the cluster is yours to size")
+    _, points = load_sweep(args.spec)
+
+    if args.dry_run:
+        rows = sweep_run.plan(args.spec, args.out)
+        todo = [r for r in rows if r["action"] != "skip"]
+        cpu = sum(r["estimated_s"] for r in todo)
+        workers = args.workers or (None if args.scheduler else _cpu_count())
+        c = sweep_run.COST_PER_GRAIN_S
+        note = (f"estimate = grains × {c['polyhedron']} s per polyhedral grain, {c['sphere']} s per "
+                "sphere (CPU seconds on one core, measured for N ≤ 100 at p = 1e-3, tolerance 1e-8; "
+                "an order of magnitude: cost grows faster than N)")
+        if args.json:
+            print(json.dumps({"points": [{k: _clean(v) for k, v in r.items()} for r in rows],
+                              "to_run": len(todo), "estimated_cpu_s": cpu, "workers": workers,
+                              "estimated_wall_s": cpu / workers if workers else None, "note": note}))
+            return 0
+        cols = ["point", "name", *_varied(points), "n_grains", "status", "action", "estimated_s"]
+        _print_rows(rows, cols)
+        wall = f", ≈ {cpu / workers:.3g} s on {workers} workers" if workers else ""
+        print(f"{len(rows)} points, {len(todo)} to run ({len(rows) - len(todo)} done): estimated "
+              f"{cpu:.3g} CPU-s{wall}")
+        print(note)
+        return 0
+
+    if args.summary_only:
+        table = sweep_run.summary_table(args.spec, args.out)
+    else:
+        try:
+            table = sweep_run.sweep(args.spec, args.out, scheduler=args.scheduler, workers=args.workers,
+                                    retries=args.retries, progress=not args.quiet)
+        except OSError as exc:  # e.g. the scheduler cannot be reached
+            raise OSError(f"sweep: {exc}") from None
+    rows = _records(table)
+    attrs = dict(getattr(table, "attrs", {}) or {})
+    n_ok = sum(r["status"] == "converged" for r in rows)
+    out_csv = os.path.join(args.out, "summary.csv")
+    if args.json:
+        print(json.dumps({"points": rows, "converged": n_ok, "total": len(rows),
+                          **{k: attrs.get(k) for k in ("ran", "resumed", "skipped", "failed")},
+                          "summary": out_csv}, default=str))
+    else:
+        cols = ["point", "name", *_varied(points), "status", "density", "pressure_ratio", "iterations",
+                "wall_time_s"]
+        _print_rows(rows, [c for c in cols if any(c in r for r in rows)])
+        ran = len(attrs.get("ran", [])) + len(attrs.get("resumed", []))
+        extra = (f"; this call ran {ran}, resumed {len(attrs.get('resumed', []))}, skipped "
+                 f"{len(attrs.get('skipped', []))}" if attrs else "")
+        print(f"{n_ok}/{len(rows)} points converged{extra} → {out_csv}")
+        for name, msg in (attrs.get("failed") or {}).items():
+            print(f"granular: point {name} failed: {msg}", file=sys.stderr)
+    return 0 if n_ok == len(rows) else 1

@@ -1,0 +1,453 @@
+"""Carry out a sweep on Dask: one task per point, one HDF5 file per point, a summary table.
+
+Each point runs ``granular.run(spec, out=DIR/<name>.h5)`` on a Dask worker.  The
+files are the truth: which points are done, which resume from a checkpoint and
+what the summary table says are all read back from ``DIR`` (granular writes
+every file atomically, so a file is either absent, an earlier checkpoint or
+the finished run).
+
+Nothing here imports Dask until a sweep actually has points to run.
+"""
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import csv
+import json
+import math
+import os
+import sys
+import time
+import uuid
+from pathlib import Path
+from typing import Any
+
+from .spec import Point, load_sweep
+
+__all__ = ["sweep", "plan", "summary_table", "point_status", "run_point", "estimate_cost",
+           "local_cluster", "WORKER_ENV", "COST_PER_GRAIN_S"]
+
+#: Environment of LocalCluster workers: one thread per worker process, for numba
+#: and every BLAS (the workers are the parallelism).
+WORKER_ENV = {"NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
+              "OPENBLAS_NUM_THREADS": "1"}
+
+#: Rough CPU seconds per grain for ``--dry-run``'s estimate, by grain family.  Measured
+#: on one core of a 2.6 GHz Xeon for N = 16–100 at p = 1e-3 and tolerance 1e-8
+#: (see docs/sweeps.md); the real cost grows faster than N and depends on the
+#: pressure, tolerance and seed, so read it as an order of magnitude.
+COST_PER_GRAIN_S = {"sphere": 0.015, "polyhedron": 0.1}
+
+#: Root attributes of a run file that are not summary figures.
+_NOT_SUMMARY = {"format", "format_version", "spec", "provenance"}
+#: Status of a point's file → what a sweep does with it.
+ACTIONS = {"done": "skip", "missing": "run", "incomplete": "resume", "not-converged": "rerun",
+           "unreadable": "rerun", "failed": "rerun"}
+
+
+# --------------------------------------------------------------------------- files
+def _error_file(path: Path) -> Path:
+    return path.with_name(path.stem + ".error")
+
+
+def point_status(path: str | Path, spec=None) -> str:
+    """What is on disk for one point.
+
+    ``"missing"``, ``"done"`` (complete and converged), ``"not-converged"``
+    (complete, not converged), ``"incomplete"`` (a checkpoint to resume from),
+    ``"unreadable"`` (not a readable granular run file, or unfinished without a
+    checkpoint), ``"mismatch"`` (a run of a different spec than ``spec``), or
+    ``"failed"`` (no usable file, an error recorded by an earlier sweep).
+    """
+    from ..io.hdf5 import RunFileError, open_run
+
+    path = Path(path)
+    if not path.exists():
+        return "failed" if _error_file(path).exists() else "missing"
+    try:
+        with open_run(path) as f:
+            complete = bool(f.attrs.get("complete", False))
+            converged = bool(f.attrs.get("converged", False))
+            has_ck = "checkpoint" in f
+            stored = f.attrs.get("spec")
+    except (RunFileError, OSError):
+        return "unreadable"
+    if spec is not None:
+        try:
+            stored = json.loads(stored.decode() if isinstance(stored, bytes) else stored)
+        except (TypeError, ValueError):
+            return "unreadable"
+        if stored != spec.model_dump(mode="json"):
+            return "mismatch"
+    if complete:
+        return "done" if converged else "not-converged"
+    return "incomplete" if has_ck else "unreadable"
+
+
+def _clean_temporaries(path: Path) -> None:
+    """Remove what a killed writer of ``path`` left behind (granular's temp and probe files)."""
+    for pattern in (f".{path.name}.tmp-*", f".{path.name}.probe-*"):
+        for stale in path.parent.glob(pattern):
+            with contextlib.suppress(OSError):
+                stale.unlink()
+
+
+def _write_atomic(path: Path, write) -> None:
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:6]}")
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+# --------------------------------------------------------------------------- the task
+def run_point(spec_data: dict, path: str) -> dict:
+    """Run one point on a worker (the Dask task).
+
+    Decides at run time, from the file, whether to start afresh or resume a
+    checkpoint, so a point rescheduled after its worker died continues where
+    the last checkpoint left it.
+    """
+    import granular
+    from granular.spec import RunSpec
+
+    spec = RunSpec.from_data(spec_data, source=Path(path).name)
+    path = Path(path)
+    status = point_status(path, spec)
+    t0 = time.perf_counter()
+    info = {"pid": os.getpid(), "status_before": status}
+    if status == "done":
+        return dict(info, action="skip", converged=True, wall_s=0.0)
+    if status == "mismatch":
+        raise ValueError(f"{path}: holds a run of a different spec")
+    _clean_temporaries(path)
+    resume = status == "incomplete"
+    result = granular.run(spec, out=path, resume=resume)
+    with contextlib.suppress(OSError):
+        _error_file(path).unlink()
+    return dict(info, action="resume" if resume else "run", converged=bool(result.summary["converged"]),
+                wall_s=time.perf_counter() - t0)
+
+
+# --------------------------------------------------------------------------- planning
+def estimate_cost(spec) -> float:
+    """Rough CPU seconds of one run: Σ grains × :data:`COST_PER_GRAIN_S` of their family."""
+    total = 0.0
+    for g in spec.grains:
+        fam = "sphere" if g.shape["kind"] == "sphere" else "polyhedron"
+        total += g.count * COST_PER_GRAIN_S[fam]
+    return total
+
+
+def _param_value(v: Any):
+    if isinstance(v, (dict, list)):
+        return json.dumps(v, sort_keys=True)
+    return v
+
+
+def plan(spec, out) -> list[dict]:
+    """Every point with its status on disk, the action a sweep takes and its estimated cost."""
+    _, points = load_sweep(spec)
+    out = Path(out)
+    rows = []
+    for p in points:
+        st = point_status(out / p.file, p.spec)
+        rows.append({"point": p.index, "name": p.name, **{k: _param_value(v) for k, v in p.params.items()},
+                     "n_grains": p.spec.n_grains, "status": st, "action": ACTIONS.get(st, "error"),
+                     "estimated_s": estimate_cost(p.spec)})
+    return rows
+
+
+# --------------------------------------------------------------------------- the table
+class SweepTable(list):
+    """The summary as a list of dicts (when pandas is not installed); ``.attrs`` as a DataFrame's."""
+
+    attrs: dict
+
+
+def _scalar(v):
+    import numpy as np
+
+    if isinstance(v, bytes):
+        v = v.decode()
+    if isinstance(v, np.generic):
+        v = v.item()
+    if isinstance(v, str) and v == "null":
+        return None
+    if isinstance(v, (bool, int, float, str)) or v is None:
+        return v
+    if isinstance(v, np.ndarray):
+        return json.dumps(v.tolist())
+    return json.dumps(v)
+
+
+def _read_summary(path: Path) -> dict:
+    from ..io.hdf5 import open_run
+
+    with open_run(path) as f:
+        return {k: _scalar(v) for k, v in f.attrs.items() if k not in _NOT_SUMMARY}
+
+
+def summary_table(spec, out, write: bool = True):
+    """The sweep's summary, rebuilt from the files in ``out``: one row per point.
+
+    Columns: ``point``, ``name``, the varied parameters (dotted paths; objects as
+    JSON), ``status`` (``converged``, ``not converged``, ``incomplete``,
+    ``missing``, ``failed``, ``unreadable``, ``mismatch``), the run's summary
+    figures (the HDF5 root attributes: ``n_grains``, ``density``,
+    ``pressure_ratio``, ``iterations``, ``wall_time_s``, ``converged`` …),
+    ``error`` and ``file``.  With ``write``, also stores ``out/summary.csv``
+    (and ``out/summary.parquet`` when pyarrow is importable), atomically.
+
+    Returns a pandas DataFrame if pandas is installed, else a list of dicts.
+    """
+    _, points = load_sweep(spec)
+    return _table(points, Path(out), write)
+
+
+def _table(points: list[Point], out: Path, write: bool = True):
+    from ..runner import SUMMARY_KEYS
+
+    rows = []
+    for p in points:
+        path = out / p.file
+        st = point_status(path, p.spec)
+        row = {"point": p.index, "name": p.name, **{k: _param_value(v) for k, v in p.params.items()}}
+        row["status"] = {"done": "converged", "not-converged": "not converged"}.get(st, st)
+        if st in ("done", "not-converged", "incomplete", "mismatch"):
+            with contextlib.suppress(Exception):
+                summ = _read_summary(path)
+                summ.pop("complete", None)
+                row.update({k: summ[k] for k in SUMMARY_KEYS if k in summ})
+                row.update({k: summ[k] for k in sorted(summ) if k not in row})
+        err = _error_file(path)
+        row["error"] = err.read_text().strip() if err.exists() and st != "done" else None
+        row["file"] = p.file
+        rows.append(row)
+    columns: list[str] = []
+    for r in rows:
+        columns += [k for k in r if k not in columns]
+    rows = [{c: r.get(c) for c in columns} for r in rows]
+    if write:
+        _write_csv(out / "summary.csv", rows, columns)
+    try:
+        import pandas as pd
+    except ImportError:
+        table = SweepTable(rows)
+        table.attrs = {}
+        return table
+    df = pd.DataFrame(rows, columns=columns)
+    if write:
+        try:
+            import pyarrow  # noqa: F401
+        except ImportError:
+            pass
+        else:
+            _write_atomic(out / "summary.parquet", lambda tmp: df.to_parquet(tmp, index=False))
+    return df
+
+
+def _write_csv(path: Path, rows: list[dict], columns: list[str]) -> None:
+    def write(tmp):
+        with open(tmp, "w", newline="") as fh:
+            w = csv.DictWriter(fh, fieldnames=columns)
+            w.writeheader()
+            for r in rows:
+                w.writerow({k: ("" if v is None else v) for k, v in r.items()})
+    _write_atomic(path, write)
+
+
+# --------------------------------------------------------------------------- clusters
+def local_cluster(workers: int | None = None, **kwargs):
+    """A ``distributed.LocalCluster`` for sweeps: ``workers`` single-threaded worker
+    processes (default: one per core), numba/BLAS threads pinned to 1, no dashboard."""
+    import logging
+
+    import dask.system
+    from distributed import LocalCluster
+
+    n = int(workers or dask.system.CPU_COUNT or 1)
+    opts = dict(n_workers=n, threads_per_worker=1, processes=True, env=dict(WORKER_ENV),
+                dashboard_address=None, silence_logs=logging.ERROR)
+    opts.update(kwargs)
+    return LocalCluster(**opts)
+
+
+@contextlib.contextmanager
+def _client(client=None, scheduler: str | None = None, workers: int | None = None):
+    if client is not None:
+        yield client
+        return
+    from distributed import Client
+
+    if scheduler:
+        c = Client(scheduler)
+        try:
+            yield c
+        finally:
+            c.close()
+        return
+    cluster = local_cluster(workers)
+    try:
+        c = Client(cluster)
+        try:
+            yield c
+        finally:
+            c.close()
+    finally:
+        cluster.close()
+
+
+# --------------------------------------------------------------------------- progress
+class _Display:
+    """tqdm on stderr: points done / running / failed and time per point."""
+
+    def __init__(self, total: int, skipped: int, enabled: bool):
+        self.bar = None
+        self.walls: list[float] = []
+        if enabled:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, file=sys.stderr, unit="pt", dynamic_ncols=True,
+                            desc=f"sweep ({skipped} done before)" if skipped else "sweep",
+                            bar_format="{desc}: {n_fmt}/{total_fmt} [{elapsed}<{remaining}]{postfix}")
+        self.done = self.failed = self.running = 0
+
+    def update(self, finished: int = 0, running: int | None = None):
+        if running is not None:
+            self.running = running
+        if self.bar is None:
+            return
+        per = f"{sum(self.walls) / len(self.walls):.1f}s/pt" if self.walls else "-"
+        self.bar.set_postfix_str(f"done={self.done} running={self.running} failed={self.failed} "
+                                 f"time/pt={per}", refresh=False)
+        self.bar.update(finished)
+        self.bar.refresh()
+
+    def close(self):
+        if self.bar is not None:
+            self.bar.close()
+
+
+def _running(client, keys: set) -> int | None:
+    """Points executing now: per worker, our tasks assigned to it, at most its thread count."""
+    try:
+        proc = client.processing()
+        nth = client.nthreads()
+    except Exception:  # pragma: no cover - a display figure, never fatal
+        return None
+    return sum(min(sum(1 for k in ks if k in keys), nth.get(w, 1)) for w, ks in proc.items())
+
+
+# --------------------------------------------------------------------------- the sweep
+def sweep(spec, out, client=None, *, scheduler: str | None = None, workers: int | None = None,
+          progress: bool = False, retries: int | None = None):
+    """Run every point of a sweep that is not already done, then rebuild the summary.
+
+    Parameters
+    ----------
+    spec : SweepSpec, dict or path
+        The sweep spec (a JSON file, its data, or a model).
+    out : path
+        Folder for the per-point HDF5 files and ``summary.csv`` (created if needed).
+    client : distributed.Client, optional
+        Run on this client's cluster.  Without one, ``scheduler`` (an address) is
+        connected to, or a :func:`local_cluster` of ``workers`` processes is started
+        and closed again.  No cluster starts when every point is already done.
+    progress : bool
+        Show a progress display on stderr.
+    retries : int, optional
+        Times Dask retries a point that raised (default: the spec's ``retries``).
+
+    Returns
+    -------
+    pandas.DataFrame or list of dict
+        The summary table (see :func:`summary_table`); ``.attrs`` holds the
+        names of the points this call ``ran``, ``resumed``, ``skipped`` and saw
+        ``failed`` (with their errors).
+    """
+    from ..io.hdf5 import RunFileError, check_writable
+
+    sweep_spec, points = load_sweep(spec)
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise RunFileError(f"{out}: is not a folder")
+    out.mkdir(parents=True, exist_ok=True)
+    check_writable(out / "summary.csv")
+    out = out.resolve()
+    status = {p.name: point_status(out / p.file, p.spec) for p in points}
+    bad = [p for p in points if status[p.name] == "mismatch"]
+    if bad:
+        names = ", ".join(str(out / p.file) for p in bad[:5]) + (" …" if len(bad) > 5 else "")
+        raise RunFileError(f"{len(bad)} file{'s' * (len(bad) > 1)} in {out} hold a run of a different "
+                           f"spec than the sweep's point of that name ({names}); use another --out "
+                           "or remove them")
+    todo = [p for p in points if status[p.name] != "done"]
+    report = {"ran": [], "resumed": [], "skipped": [p.name for p in points if status[p.name] == "done"],
+              "failed": {}, "wall_s": {}}
+    retries = sweep_spec.retries if retries is None else int(retries)
+    if todo:
+        with _client(client, scheduler, workers) as c:
+            _execute(c, todo, out, retries, report, progress, len(report["skipped"]))
+    table = _table(points, out)
+    table.attrs.update(report)
+    return table
+
+
+def _execute(client, todo: list[Point], out: Path, retries: int, report: dict, progress: bool,
+             skipped: int) -> None:
+    from distributed import wait
+
+    token = uuid.uuid4().hex[:8]
+    futures = {}
+    for p in todo:
+        key = f"granular-sweep-{p.name}-{token}"
+        f = client.submit(run_point, p.spec.model_dump(mode="json"), str(out / p.file), key=key,
+                          retries=retries, pure=False)
+        futures[f] = p
+    display = _Display(len(todo), skipped, progress)
+    pending = set(futures)
+    keys = {f.key for f in futures}
+    last_poll = 0.0
+    try:
+        display.update(0, 0)
+        while pending:
+            try:
+                done, _ = wait(list(pending), timeout=1.0, return_when="FIRST_COMPLETED")
+            except (TimeoutError, asyncio.TimeoutError):
+                done = set()
+            finished = 0
+            for f in done:
+                p = futures[f]
+                pending.discard(f)
+                keys.discard(f.key)
+                finished += 1
+                if f.status == "finished":
+                    res = f.result()
+                    if res["action"] == "skip":
+                        report["skipped"].append(p.name)
+                    else:
+                        report["resumed" if res["action"] == "resume" else "ran"].append(p.name)
+                        report["wall_s"][p.name] = res["wall_s"]
+                        display.walls.append(res["wall_s"])
+                    display.done += 1
+                else:
+                    exc = f.exception()
+                    msg = f"{type(exc).__name__}: {exc}"
+                    report["failed"][p.name] = msg
+                    display.failed += 1
+                    with contextlib.suppress(OSError):
+                        _write_atomic(_error_file(out / p.file), lambda tmp, m=msg: Path(tmp).write_text(m + "\n"))
+                f.release()
+            now = time.perf_counter()
+            running = None
+            if display.bar is not None and (finished or now - last_poll > 2.0):
+                running = _running(client, keys)
+                last_poll = now
+            display.update(finished, running)
+    finally:
+        display.close()
+        for f in pending:
+            f.cancel()
