@@ -105,9 +105,18 @@ class Simulation:
         """The seeded start the spec asks for."""
         init = self.spec.initial
         if isinstance(init, FileStart):
-            from .io.hdf5 import read_state
+            if init.format == "gsd":
+                from .export.gsd import read_gsd_state
 
-            state = read_state(init.path)
+                state = read_gsd_state(init.path, frame=init.frame, shapes=list(self.shapes))
+            elif init.format == "xyz":
+                from .export.xyz import read_xyz_state
+
+                state = read_xyz_state(init.path, shapes=list(self.shapes))
+            else:
+                from .io.hdf5 import read_state
+
+                state = read_state(init.path)
             if state.n_grains != len(self.species):
                 raise ValueError(f"initial.path: {init.path} holds {state.n_grains} grains, the spec "
                                  f"asks for {len(self.species)}")

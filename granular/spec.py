@@ -104,10 +104,14 @@ class RandomStart(Strict):
 
 
 class FileStart(Strict):
-    """Start from the final (or checkpointed) state of a granular HDF5 file."""
+    """Start from a packing made elsewhere: a granular run file (its final or checkpointed
+    state), a GSD frame (HOOMD-blue) or an extended-XYZ file (ASE, OVITO)."""
 
     kind: Literal["file"]
     path: str
+    format: Literal["hdf5", "gsd", "xyz"] = Field("hdf5", description="File format: a granular run "
+                                                  "file, a GSD frame or an extended-XYZ file.")
+    frame: int = Field(-1, description="GSD frame index (format 'gsd' only; -1 = the last).")
 
 
 InitialSpec = Annotated[Union[RandomStart, FileStart], Field(discriminator="kind")]

@@ -323,3 +323,23 @@ def test_cli_module_import_is_cheap():
             "bad = [m for m in ('gsd', 'matplotlib', 'numpy', 'h5py') if m in sys.modules]; "
             "assert not bad, bad; assert callable(c.register)")
     subprocess.run([sys.executable, "-c", code], check=True, timeout=60)
+
+
+@pytest.mark.parametrize("fmt", ["gsd", "xyz"])
+def test_run_starts_from_an_exported_packing(tmp_path, fmt):
+    """A packing exported to GSD / extended XYZ starts a new run (initial kind 'file')."""
+    pytest.importorskip("gsd") if fmt == "gsd" else None
+    import granular
+
+    base = {"seed": 5, "grains": [{"shape": {"kind": "tetrahedron"}, "count": 12}],
+            "stress": {"pressure": 1e-3}, "convergence": {"force": 1e-6, "stress": 1e-6}}
+    first = tmp_path / "first.h5"
+    r1 = granular.run(base, out=first)
+    assert r1.summary["converged"]
+    exported = tmp_path / f"first.{fmt}"
+    (export_gsd if fmt == "gsd" else export_xyz)(first, exported)
+    r2 = granular.run(dict(base, initial={"kind": "file", "path": str(exported), "format": fmt}))
+    assert r2.summary["converged"]
+    # it started jammed: far fewer iterations than from the dilute start, same density
+    assert r2.summary["iterations"] < r1.summary["iterations"] / 5
+    assert abs(r2.summary["density"] - r1.summary["density"]) < 1e-4

@@ -155,6 +155,21 @@ def test_other_spec_in_the_folder_is_refused(swept, tmp_path):
         granular.sweep.sweep(other, out)
 
 
+def test_failing_point_is_reported_and_the_others_finish(client, tmp_path):
+    spec = {"base": {"seed": 1, "grains": [{"shape": {"kind": "sphere", "diameter": 1.0}, "count": 8}],
+                     "stress": {"pressure": 1e-3}, "convergence": TOL},
+            "mode": "points", "retries": 1,
+            "points": [{"seed": 1}, {"seed": 2, "initial": {"kind": "file", "path": str(tmp_path / "none.h5")}}]}
+    out = tmp_path / "runs"
+    table = granular.sweep.sweep(spec, out, client=client)
+    good, bad = table["name"]
+    assert list(table["status"]) == ["converged", "failed"]
+    assert table.attrs["ran"] == [good] and list(table.attrs["failed"]) == [bad]
+    assert "none.h5" in table["error"][1] and (out / f"{bad}.error").exists()
+    again = granular.sweep.sweep(spec, out, client=client)       # the failed point is tried again
+    assert again.attrs["skipped"] == [good] and list(again.attrs["failed"]) == [bad]
+
+
 def test_killed_worker_mid_sweep(client, tmp_path):
     """SIGKILL the worker process running a point once that point has written a mid-stage
     checkpoint: Dask reschedules it, it resumes from the checkpoint, and the sweep ends with
