@@ -20,6 +20,7 @@ from granular.spec import SpecError
 from conftest import ROOT, run_cli, write_json
 
 pytest.importorskip("distributed")
+pytest.importorskip("pandas")
 
 from granular.sweep import load_sweep, point_name  # noqa: E402
 from granular.sweep import run as sweep_run  # noqa: E402

@@ -20,8 +20,9 @@ from __future__ import annotations
 
 import sys
 import types
+from importlib import import_module
 
-from .spec import Point, SweepSpec, expand, load_sweep, point_name
+_LAZY = {name: "granular.sweep.spec" for name in ("SweepSpec", "Point", "load_sweep", "expand", "point_name")}
 
 
 def sweep(spec, out, client=None, **kwargs):
@@ -46,6 +47,16 @@ def summary_table(spec, out, write: bool = True):
 
 
 __all__ = ["sweep", "plan", "summary_table", "SweepSpec", "Point", "load_sweep", "expand", "point_name"]
+
+
+def __getattr__(name):
+    if name in _LAZY:
+        return getattr(import_module(_LAZY[name]), name)
+    raise AttributeError(f"module 'granular.sweep' has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(list(globals()) + list(_LAZY))
 
 
 class _CallableModule(types.ModuleType):

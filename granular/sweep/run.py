@@ -29,8 +29,10 @@ __all__ = ["sweep", "plan", "summary_table", "point_status", "run_point", "estim
 
 #: Environment of LocalCluster workers: one thread per worker process, for numba
 #: and every BLAS (the workers are the parallelism).
+#: The statistical profiler (for the dashboard's profile page) is off: it takes the GIL
+#: every 10 ms in a process that does nothing but run points.
 WORKER_ENV = {"NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1",
-              "OPENBLAS_NUM_THREADS": "1"}
+              "OPENBLAS_NUM_THREADS": "1", "DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED": "False"}
 
 #: Rough CPU seconds per grain for ``--dry-run``'s estimate, by grain family.  Measured
 #: on one core of a 2.6 GHz Xeon for N = 16–100 at p = 1e-3 and tolerance 1e-8
@@ -116,10 +118,10 @@ def run_point(spec_data: dict, path: str) -> dict:
     spec = RunSpec.from_data(spec_data, source=Path(path).name)
     path = Path(path)
     status = point_status(path, spec)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.thread_time()
     info = {"pid": os.getpid(), "status_before": status}
     if status == "done":
-        return dict(info, action="skip", converged=True, wall_s=0.0)
+        return dict(info, action="skip", converged=True, wall_s=0.0, cpu_s=0.0)
     if status == "mismatch":
         raise ValueError(f"{path}: holds a run of a different spec")
     _clean_temporaries(path)
@@ -128,7 +130,7 @@ def run_point(spec_data: dict, path: str) -> dict:
     with contextlib.suppress(OSError):
         _error_file(path).unlink()
     return dict(info, action="resume" if resume else "run", converged=bool(result.summary["converged"]),
-                wall_s=time.perf_counter() - t0)
+                wall_s=time.perf_counter() - t0, cpu_s=time.thread_time() - c0)
 
 
 # --------------------------------------------------------------------------- planning
@@ -204,7 +206,12 @@ def summary_table(spec, out, write: bool = True):
     Returns a pandas DataFrame if pandas is installed, else a list of dicts.
     """
     _, points = load_sweep(spec)
-    return _table(points, Path(out), write)
+    out = Path(out)
+    if write and not out.is_dir():
+        from ..io.hdf5 import RunFileError
+
+        raise RunFileError(f"{out}: no such folder")
+    return _table(points, out, write)
 
 
 def _table(points: list[Point], out: Path, write: bool = True):
@@ -366,7 +373,8 @@ def sweep(spec, out, client=None, *, scheduler: str | None = None, workers: int 
     pandas.DataFrame or list of dict
         The summary table (see :func:`summary_table`); ``.attrs`` holds the
         names of the points this call ``ran``, ``resumed``, ``skipped`` and saw
-        ``failed`` (with their errors).
+        ``failed`` (name → error), and the ``wall_s`` and ``cpu_s`` (CPU time of
+        the task's thread) of each point it ran.
     """
     from ..io.hdf5 import RunFileError, check_writable
 
@@ -386,7 +394,7 @@ def sweep(spec, out, client=None, *, scheduler: str | None = None, workers: int 
                            "or remove them")
     todo = [p for p in points if status[p.name] != "done"]
     report = {"ran": [], "resumed": [], "skipped": [p.name for p in points if status[p.name] == "done"],
-              "failed": {}, "wall_s": {}}
+              "failed": {}, "wall_s": {}, "cpu_s": {}}
     retries = sweep_spec.retries if retries is None else int(retries)
     if todo:
         with _client(client, scheduler, workers) as c:
@@ -431,6 +439,7 @@ def _execute(client, todo: list[Point], out: Path, retries: int, report: dict, p
                     else:
                         report["resumed" if res["action"] == "resume" else "ran"].append(p.name)
                         report["wall_s"][p.name] = res["wall_s"]
+                        report["cpu_s"][p.name] = res["cpu_s"]
                         display.walls.append(res["wall_s"])
                     display.done += 1
                 else:
