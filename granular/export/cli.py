@@ -1,4 +1,4 @@
-"""``granular export`` and ``granular render`` (registered by ``granular.cli``).
+"""``granular export``, ``granular render`` and ``granular plot`` (registered by ``granular.cli``).
 
 Importing this module is cheap: gsd, matplotlib, h5py and NumPy load inside the
 handlers only.
@@ -42,6 +42,14 @@ def cmd_render(args) -> int:
     return 0
 
 
+def cmd_plot(args) -> int:
+    from .plot import plot_file
+
+    res = plot_file(args.run, args.out, kind=args.figure)
+    print(f"{args.run} → {res['out']}: {res['kind']}")
+    return 0
+
+
 def register(sub) -> None:
     """Add the ``export`` and ``render`` subcommands to ``granular``'s subparsers."""
     e = sub.add_parser("export", help="write a run's final state as GSD (HOOMD, OVITO, freud) "
@@ -63,3 +71,9 @@ def register(sub) -> None:
     r.add_argument("--size", type=float, default=8.0, help="figure size in inches (square)")
     r.add_argument("--dpi", type=int, default=150)
     r.set_defaults(func=cmd_render)
+    p = sub.add_parser("plot", help="figures of a run file: convergence history, g(r), shear path, "
+                                    "pressure ladder")
+    p.add_argument("run", metavar="RUN.h5")
+    p.add_argument("figure", nargs="?", default="history", choices=("history", "rdf", "shear", "ladder"))
+    p.add_argument("--out", required=True, metavar="FIG.png", help="PNG, PDF or SVG")
+    p.set_defaults(func=cmd_plot)
