@@ -25,6 +25,7 @@ _LAZY = {
     "overlap": ("granular.overlap", "overlap"),
     "registry": ("granular.registry", None),
     "shapes": ("granular.shapes", None),
+    "sweep": ("granular.sweep", None),
 }
 
 

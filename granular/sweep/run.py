@@ -14,7 +14,6 @@ import asyncio
 import contextlib
 import csv
 import json
-import math
 import os
 import sys
 import time
