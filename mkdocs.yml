@@ -35,7 +35,6 @@ plugins:
             show_root_heading: true
             show_root_full_path: true
             show_signature_annotations: false
-            separate_signature: true
             members_order: source
             filters: ["!^_"]
             heading_level: 3

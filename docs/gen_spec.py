@@ -241,8 +241,7 @@ def render(schema: dict | None = None) -> str:
     ]
     top = dict(schema)
     out += _table(schema, top, spec_module.RunSpec, skip=(), fallback=FALLBACK,
-                  extra_default={"potential": "by shape (see description)",
-                                 "initial": _fmt({"kind": "random", "density": 0.001})})
+                  extra_default={"potential": "by shape (see description)"})
     out.append("")
 
     for def_name, (where, anchor) in SECTIONS.items():

@@ -73,9 +73,12 @@ class BroadPhase(Plugin, ABC):
             Interaction radii (length units).
         margin : float
             Extra distance (the skin), length units.
-        Returns pairs whose image vectors refer to the *unwrapped* input
-        coordinates, so ``h (s_j - s_i + n)`` is the separation for the
-        ``fractional`` array as given.
+
+        Returns
+        -------
+        PairList
+            Pairs whose image vectors refer to the *unwrapped* input coordinates, so
+            ``h (s_j - s_i + n)`` is the separation for the ``fractional`` array as given.
         """
 
 

@@ -185,10 +185,24 @@ def _scalar(v):
 
 
 def _read_summary(path: Path) -> dict:
+    """Root summary attributes, plus every scalar of ``/analysis/<kind>`` as ``kind.key``."""
+    import h5py
+
     from ..io.hdf5 import open_run
 
     with open_run(path) as f:
-        return {k: _scalar(v) for k, v in f.attrs.items() if k not in _NOT_SUMMARY}
+        out = {k: _scalar(v) for k, v in f.attrs.items() if k not in _NOT_SUMMARY}
+        an = f.get("analysis")
+        if an is not None:
+            for kind in an:
+                g = an[kind]
+                if not isinstance(g, h5py.Group):
+                    continue
+                for key, val in g.attrs.items():
+                    v = _scalar(val)
+                    if isinstance(v, (bool, int, float)) or v is None:
+                        out[f"{kind}.{key}"] = v
+        return out
 
 
 def summary_table(spec, out, write: bool = True):
