@@ -12,6 +12,7 @@ hooks:
 
 exclude_docs: |
   gen_spec.py
+  gen_results.py
   hooks/
   *.jsonl
 
@@ -51,6 +52,7 @@ nav:
   - Export and rendering: export.md
   - Sweeps: sweeps.md
   - Results:
+      - The paper's ensembles (sweeps): results.md
       - Error against run time: error_vs_time.md
       - Numerical stability: stability.md
       - Broad and narrow phase: neighbours_and_narrow_phase.md
