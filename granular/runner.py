@@ -68,6 +68,7 @@ def execute(sim, out=None, progress=False, resume=False) -> RunResult:
     provenance = sim.provenance()
     history = {c: [] for c in HISTORY_COLUMNS}
     done: list[dict] = []
+    stage_states: list[dict | None] = []
     start_stage, checkpoint = 0, None
     totals = {"iterations": 0, "evaluations": 0, "wall": 0.0}
     if resume:
@@ -80,7 +81,12 @@ def execute(sim, out=None, progress=False, resume=False) -> RunResult:
         ck = data.get("checkpoint")
         if ck is None:
             raise hdf5.RunFileError(f"{out}: has no checkpoint to resume from")
-        done = [data["stages"][str(k)] for k in range(len(data.get("stages", {})))]
+        done, stage_states = [], []
+        for k in range(len(data.get("stages", {}))):
+            st = dict(data["stages"][str(k)])
+            stage_states.append({key: st.pop(key) for key in ("cell_matrix", "fractional", "orientations")
+                                 if isinstance(st.get(key), np.ndarray)} or None)
+            done.append(st)
         for c in HISTORY_COLUMNS:
             history[c] = list(np.asarray(data["history"].get(c, [])))
         start_stage = int(ck["stage"])
@@ -102,7 +108,7 @@ def execute(sim, out=None, progress=False, resume=False) -> RunResult:
         hdf5.write_run(out, spec_json=spec.model_dump_json(), state=state_now,
                        history={c: np.asarray(v) for c, v in history.items()},
                        summary=summ, provenance=provenance, stages=done, complete=complete,
-                       checkpoint=ck, analysis=analysis)
+                       checkpoint=ck, analysis=analysis, stage_states=stage_states)
         last_write[0] = time.perf_counter()
 
     stopped = [None]
@@ -183,6 +189,9 @@ def execute(sim, out=None, progress=False, resume=False) -> RunResult:
                             summary_k[f"{kind}.{key}"] = val
                 sim.potential.prepare(state.shapes, state.species)
             done.append(summary_k)
+            stage_states.append({"cell_matrix": state.cell.copy(), "fractional": state.fractional.copy(),
+                                 "orientations": None if state.orientations is None
+                                 else state.orientations.copy()})
             totals["wall"] = time.perf_counter() - t_start
             if display is not None:
                 display.next_stage()

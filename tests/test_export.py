@@ -295,8 +295,6 @@ def test_cli_export_render_on_a_real_run(tmp_path, capsys):
     back = read_xyz_state(tmp_path / "t.xyz")
     np.testing.assert_allclose(back.cell, st.cell, atol=1e-12)           # already symmetric
     np.testing.assert_allclose(back.fractional, st.wrapped().fractional, atol=1e-12)
-    assert main(["export", str(run), "--format", "gsd", "--frames", "stages"]) == 2
-    assert "final state" in capsys.readouterr().err
     assert main(["export", str(tmp_path / "missing.h5"), "--format", "xyz"]) == 2
     assert main(["export", str(run)]) == 2                                # no format, no suffix
     if _has("gsd"):
@@ -343,3 +341,32 @@ def test_run_starts_from_an_exported_packing(tmp_path, fmt):
     # it started jammed: far fewer iterations than from the dilute start, same density
     assert r2.summary["iterations"] < r1.summary["iterations"] / 5
     assert abs(r2.summary["density"] - r1.summary["density"]) < 1e-4
+
+
+def test_protocol_path_exports_as_frames(tmp_path):
+    """A pressure ladder exports one frame per stage (GSD and extended XYZ)."""
+    import granular
+    from granular.export.gsd import stage_states
+    from granular.export.xyz import export_xyz
+
+    run = tmp_path / "ladder.h5"
+    spec = {"seed": 3, "grains": [{"shape": {"kind": "tetrahedron"}, "count": 12}],
+            "stress": {"pressure": 1e-3}, "protocol": {"kind": "pressure-ladder", "steps": 2, "fit_points": 3},
+            "convergence": {"force": 1e-6, "stress": 1e-6}}
+    r = granular.run(spec, out=run)
+    states = stage_states(run)
+    assert len(states) == len(r.stages) == 3
+    # the last stage is the final state; densities follow the stage summaries
+    np.testing.assert_array_equal(states[-1].fractional, read_state(run).fractional)
+    for st, summ in zip(states, r.stages):
+        assert st.density == pytest.approx(summ["density"], rel=1e-12)
+    res = export_xyz(run, tmp_path / "ladder.xyz", frames="stages")
+    assert res["frames"] == 3
+    assert (tmp_path / "ladder.xyz").read_text().count("Lattice=") == 3
+    if _has("gsd"):
+        import gsd.hoomd
+
+        export_gsd(run, tmp_path / "ladder.gsd", frames="stages")
+        with gsd.hoomd.open(str(tmp_path / "ladder.gsd")) as traj:
+            assert len(traj) == 3
+            assert [int(f.configuration.step) for f in traj] == [0, 1, 2]

@@ -21,14 +21,14 @@ def cmd_export(args) -> int:
 
         res = export_gsd(args.run, args.out, frames=args.frames)
         Lx, Ly, Lz, xy, xz, yz = (float(v) for v in res["box"])
-        print(f"{args.run} → {res['out']}: GSD, 1 frame, {res['n_grains']} grains, types "
+        print(f"{args.run} → {res['out']}: GSD, {res.get('frames', 1)} frame(s), {res['n_grains']} grains, types "
               f"{', '.join(res['types'])}, box Lx={Lx:.6g} Ly={Ly:.6g} Lz={Lz:.6g} "
               f"xy={xy:.6g} xz={xz:.6g} yz={yz:.6g}")
     else:
         from .xyz import export_xyz
 
         res = export_xyz(args.run, args.out, frames=args.frames)
-        print(f"{args.run} → {res['out']}: extended XYZ, 1 frame, {res['n_grains']} grains, "
+        print(f"{args.run} → {res['out']}: extended XYZ, {res.get('frames', 1)} frame(s), {res['n_grains']} grains, "
               f"types {', '.join(res['types'])}")
     return 0
 
@@ -59,8 +59,8 @@ def register(sub) -> None:
                    help="output format (default: from the --out suffix)")
     e.add_argument("--out", metavar="FILE", help="output file (default: RUN with .gsd/.xyz)")
     e.add_argument("--frames", choices=("final", "stages"), default="final",
-                   help="'final' (default): the final state; 'stages' is refused, run files "
-                        "(format 1) store no per-stage states")
+                   help="'final' (default): the final state; 'stages' (GSD): one frame per "
+                        "protocol stage (pressure ladder, shear steps)")
     e.set_defaults(func=cmd_export)
     r = sub.add_parser("render", help="draw a run's final state to a picture (matplotlib, headless)")
     r.add_argument("run", metavar="RUN.h5")

@@ -173,11 +173,30 @@ def gsd_frame_data(state) -> dict:
 
 def write_gsd(state, path, *, summary: dict | None = None) -> dict:
     """Write ``state`` as a one-frame GSD file (atomically).  Returns :func:`gsd_frame_data`."""
+    return write_gsd_frames([state], path, summary=summary)
+
+
+def write_gsd_frames(states, path, *, summary: dict | None = None, steps=None) -> dict:
+    """Write ``states`` as consecutive GSD frames (atomically).  Returns the last frame's data."""
+    import gsd.hoomd
+
+    frames = []
+    for k, state in enumerate(states):
+        d, f = _frame(state, summary, step=k if steps is None else int(steps[k]))
+        frames.append(f)
+    with _atomic(Path(path)) as tmp:
+        with gsd.hoomd.open(str(tmp), mode="w") as traj:
+            for f in frames:
+                traj.append(f)
+    return d
+
+
+def _frame(state, summary, step=0):
     import gsd.hoomd
 
     d = gsd_frame_data(state)
     f = gsd.hoomd.Frame()
-    f.configuration.step = 0
+    f.configuration.step = step
     f.configuration.dimensions = 3
     f.configuration.box = d["box"].astype(np.float32)
     p = f.particles
@@ -196,10 +215,7 @@ def write_gsd(state, path, *, summary: dict | None = None) -> dict:
     for k, v in (summary or {}).items():
         if isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool):
             f.log[f"granular/{k}"] = np.array([float(v)])
-    with _atomic(Path(path)) as tmp:
-        with gsd.hoomd.open(str(tmp), mode="w") as traj:
-            traj.append(f)
-    return d
+    return d, f
 
 
 def _summary_of(run_path) -> dict:
@@ -211,13 +227,32 @@ def _summary_of(run_path) -> dict:
 
 
 def _check_frames(frames: str) -> None:
-    if frames == "final":
-        return
-    if frames == "stages":
-        raise ValueError("--frames stages: a run file (format_version 1) stores only the final "
-                         "state (/state); /stages holds each stage's summary and cell but no "
-                         "positions or orientations, so only the final frame can be exported")
-    raise ValueError(f"--frames must be 'final' or 'stages', got {frames!r}")
+    if frames not in ("final", "stages"):
+        raise ValueError(f"--frames must be 'final' or 'stages', got {frames!r}")
+
+
+def stage_states(run_path) -> list:
+    """The final state of every stage of a run (a protocol path: pressure ladder, shear steps)."""
+    from ..io.hdf5 import open_run, read_state
+
+    final = read_state(run_path)
+    out = []
+    with open_run(run_path) as f:
+        sg = f.get("stages")
+        keys = sorted(sg, key=int) if sg is not None else []
+        for k in keys:
+            g = sg[k]
+            if "fractional" not in g or "cell_matrix" not in g:
+                raise ValueError(f"{run_path}: stage {k} stores no state (a run file written before "
+                                 "per-stage states were recorded); export --frames final")
+            q = g["orientations"][()] if "orientations" in g else None
+            from ..state import State
+
+            out.append(State(g["cell_matrix"][()], g["fractional"][()], q, final.species.copy(),
+                             list(final.shapes)))
+    if not out:
+        raise ValueError(f"{run_path}: no stages recorded")
+    return out
 
 
 def _import_gsd():
@@ -235,11 +270,11 @@ def export_gsd(run_path, out=None, *, frames: str = "final") -> dict:
 
     _check_frames(frames)
     _import_gsd()
-    state = read_state(run_path)
     out = Path(out) if out is not None else Path(run_path).with_suffix(".gsd")
-    d = write_gsd(state, out, summary=_summary_of(run_path))
-    return {"out": str(out), "n_grains": state.n_grains, "box": d["box"], "rotation": d["rotation"],
-            "types": d["types"]}
+    states = stage_states(run_path) if frames == "stages" else [read_state(run_path)]
+    d = write_gsd_frames(states, out, summary=_summary_of(run_path))
+    return {"out": str(out), "n_grains": states[-1].n_grains, "box": d["box"], "rotation": d["rotation"],
+            "types": d["types"], "frames": len(states)}
 
 
 # --------------------------------------------------------------------------- import

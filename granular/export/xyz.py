@@ -51,6 +51,21 @@ def _radius(shape) -> float:
 
 def write_xyz(state, path) -> dict:
     """Write ``state`` as one extended-XYZ frame (atomically).  Returns ``out``, ``types``."""
+    return write_xyz_frames([state], path)
+
+
+def write_xyz_frames(states, path) -> dict:
+    """Write ``states`` as consecutive extended-XYZ frames (atomically)."""
+    text = []
+    for st in states:
+        lines, names = _xyz_lines(st)
+        text.append("\n".join(lines) + "\n")
+    with _atomic(Path(path)) as tmp:
+        Path(tmp).write_text("".join(text))
+    return {"out": str(path), "types": names, "frames": len(states)}
+
+
+def _xyz_lines(state):
     w = state.wrapped()
     shapes = list(w.shapes)
     names = type_names(shapes)
@@ -77,20 +92,20 @@ def write_xyz(state, path) -> dict:
             cols += [_F.format(x) for x in q[i]]
         cols.append(_F.format(radius[k]))
         lines.append(" ".join(cols))
-    with _atomic(Path(path)) as tmp:
-        Path(tmp).write_text("\n".join(lines) + "\n")
-    return {"out": str(path), "types": names}
+    return lines, names
 
 
 def export_xyz(run_path, out=None, *, frames: str = "final") -> dict:
     """Export the final state of a run file to extended XYZ."""
     from ..io.hdf5 import read_state
 
+    from .gsd import stage_states
+
     _check_frames(frames)
-    state = read_state(run_path)
+    states = stage_states(run_path) if frames == "stages" else [read_state(run_path)]
     out = Path(out) if out is not None else Path(run_path).with_suffix(".xyz")
-    res = write_xyz(state, out)
-    return {**res, "n_grains": state.n_grains}
+    res = write_xyz_frames(states, out)
+    return {**res, "n_grains": states[-1].n_grains}
 
 
 def parse_comment(line: str) -> dict:

@@ -10,7 +10,8 @@ Schema (version 1)
 ``/species/<k>``           attributes ``kind``, ``spec`` (JSON) and the shape's size (``diameter``);
                            datasets ``vertices`` (V, 3) body frame and ``faces``/``face_offsets`` for polyhedra
 ``/history/<column>``      1-D arrays, one entry per recorded iteration (see ``HISTORY_COLUMNS``)
-``/stages/<k>``            attributes: that stage's summary
+``/stages/<k>``            attributes: that stage's summary; datasets ``cell_matrix`` (h),
+                           ``fractional`` (and ``orientations``): the stage's final state
 ``/checkpoint``            present while a run is unfinished: what ``--resume`` needs
 ``/analysis/<name>``       results of the analyses the spec lists (datasets and attributes)
 root attributes            ``format`` = "granular-run", ``format_version`` = 1, ``spec`` (JSON),
@@ -67,7 +68,7 @@ def check_writable(path: str | Path) -> Path:
 
 def write_run(path: str | Path, *, spec_json: str, state, history: dict, summary: dict,
               provenance: dict, stages: list, complete: bool, checkpoint: dict | None = None,
-              analysis: dict | None = None) -> None:
+              analysis: dict | None = None, stage_states: list | None = None) -> None:
     """Write a run file atomically (temporary file + fsync + rename)."""
     import h5py
 
@@ -99,6 +100,10 @@ def write_run(path: str | Path, *, spec_json: str, state, history: dict, summary
                 g = sg.create_group(str(k))
                 for key, val in st.items():
                     g.attrs[key] = _attr(val)
+                if stage_states is not None and k < len(stage_states) and stage_states[k] is not None:
+                    for key, arr in stage_states[k].items():
+                        if arr is not None:
+                            g.create_dataset(key, data=arr)
             if checkpoint is not None:
                 cg = f.create_group("checkpoint")
                 _write_tree(cg, checkpoint)
