@@ -51,3 +51,56 @@ def test_plot_of_the_wrong_kind_is_a_clear_error(tmp_path):
     p = subprocess.run(CLI + ["plot", str(run), "shear", "--out", str(tmp_path / "x.png")],
                        capture_output=True, text=True)
     assert p.returncode == 2 and "not a shear-protocol run" in p.stderr and "Traceback" not in p.stderr
+
+
+def test_history_figure_has_the_paper_fig1c_panels(tmp_path):
+    from granular.export.plot import plot_file
+
+    run = _run(tmp_path, "plain")
+    out = tmp_path / "history.png"
+    import matplotlib.pyplot as plt
+
+    before = plt.get_fignums()
+    assert plot_file(run, out, "history")["kind"] == "history"
+    assert _is_png(out) and plt.get_fignums() == before  # the figure is closed
+
+
+def test_history_iterations_are_counted_across_stages():
+    from granular.export.plot import _iteration_axis
+
+    it = _iteration_axis({"iteration": [10, 20, 25, 5, 10, 3]})
+    assert list(it) == [10, 20, 25, 30, 35, 38]
+
+
+def test_angles_figure_of_face_contacts(tmp_path):
+    spec = {"seed": 2, "grains": [{"shape": {"kind": "tetrahedron"}, "count": 12}],
+            "stress": {"pressure": 1e-3}, "convergence": {"force": 1e-5, "stress": 1e-5},
+            "analyses": [{"kind": "face-contacts"}]}
+    sp = tmp_path / "tet.json"
+    sp.write_text(json.dumps(spec))
+    run = tmp_path / "tet.h5"
+    subprocess.run(CLI + ["run", str(sp), "--out", str(run), "--quiet"], check=False)
+    from granular.export.plot import plot_file
+
+    out = tmp_path / "angles.png"
+    assert plot_file(run, out, "angles")["kind"] == "angles"
+    assert _is_png(out)
+    spheres = _run(tmp_path, "plain")
+    with pytest.raises(ValueError, match="face-contacts"):
+        plot_file(spheres, tmp_path / "x.png", "angles")
+
+
+def test_plot_sweep_means_and_spreads_over_seeds(tmp_path):
+    from granular.export.plot import plot_sweep
+
+    rows = ["point,name,grains.0.shape.s,seed,status,density,face-contacts.Z_ff",
+            "0,a,0.0,1,converged,0.70,0.5", "1,b,0.0,2,converged,0.72,0.7",
+            "2,c,1.0,1,converged,0.80,2.0", "3,d,1.0,2,failed,,"]
+    (tmp_path / "summary.csv").write_text("\n".join(rows) + "\n")
+    res = plot_sweep(tmp_path, out=tmp_path / "sweep.png")
+    assert _is_png(tmp_path / "sweep.png")
+    z = res["series"]["face-contacts.Z_ff"]
+    assert [p[0] for p in z] == [0.0, 1.0] and z[0][1] == pytest.approx(0.6) and z[1][3] == 1
+    assert z[0][2] == pytest.approx(0.1414, rel=1e-3)
+    with pytest.raises(ValueError, match="no column"):
+        plot_sweep(tmp_path, ys=("nematic.S2",))

@@ -1,13 +1,21 @@
 """``granular plot``: figures of a run file that look like figures in a paper.
 
 * ``history``: the convergence of a run — residuals (force, torque, stress,
-  |p_int/p - 1|, τ_max/p) against wall time on log–log axes, and the density
-  against iteration.  This is the "error against run time" view of any run.
+  |p_int/p - 1|, τ_max/p) against wall time on log–log axes, and, like paper
+  Fig. 1(c), the packing fraction, p_int/p_ext and the enthalpy against the
+  iteration on a log iteration axis (iterations counted across stages).
 * ``rdf``: g(r) from ``/analysis/rdf`` (run ``granular analyze RUN.h5 rdf`` first).
 * ``shear``: a shear protocol's path — Δτ/p against shear strain (the Lissajous
   curve) and the volumetric strain against pseudo-time.
 * ``ladder``: a pressure ladder — density against mean contact depth with the
   extrapolation to zero depth.
+* ``angles``: the face–face alignment-angle distribution of ``/analysis/face-contacts``
+  (the KDE ``kde_theta_deg``/``kde_density`` over a histogram of the per-contact
+  ``theta_deg``), with the face–face threshold ``angle_deg`` (1°) marked (paper Fig. 3).
+
+:func:`plot_sweep` draws sweep-level figures from a sweep folder's ``summary.csv``
+(e.g. ⟨Z_ff⟩ and φ against the octahedral-family parameter ``s``, mean ± standard
+deviation over the seeds).
 
 matplotlib (Agg backend) is imported only when a figure is drawn.
 """
@@ -18,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-KINDS = ("history", "rdf", "shear", "ladder")
+KINDS = ("history", "rdf", "shear", "ladder", "angles")
 
 
 def _pyplot():
@@ -48,7 +56,8 @@ def plot_file(path: str | Path, out: str | Path, kind: str = "history") -> dict:
         raise ValueError(f"plot: unknown figure {kind!r}; choose from {', '.join(KINDS)}")
     data = read_run(path)
     plt = _pyplot()
-    fig = {"history": _history, "rdf": _rdf, "shear": _shear, "ladder": _ladder}[kind](plt, data, path)
+    fig = {"history": _history, "rdf": _rdf, "shear": _shear, "ladder": _ladder,
+           "angles": _angles}[kind](plt, data, path)
     fig.suptitle(_title(data, path), fontsize=10)
     fig.tight_layout()
     fig.savefig(out)
@@ -56,12 +65,26 @@ def plot_file(path: str | Path, out: str | Path, kind: str = "history") -> dict:
     return {"out": str(out), "kind": kind}
 
 
+def _iteration_axis(h):
+    """Iterations counted across stages (each stage's optimizer restarts at 0)."""
+    it = np.asarray(h["iteration"], dtype=float)
+    if it.size < 2 or np.all(np.diff(it) > 0):
+        return it
+    out, offset = it.copy(), 0.0
+    for k in range(1, it.size):
+        if it[k] < it[k - 1]:
+            offset += it[k - 1]
+        out[k] = it[k] + offset
+    return out
+
+
 def _history(plt, data, path):
     h = data.get("history", {})
     if not len(np.atleast_1d(h.get("iteration", []))):
         raise ValueError(f"{path}: no history recorded")
     t = np.asarray(h["wall_time_s"], dtype=float)
-    fig, (a, b) = plt.subplots(1, 2, figsize=(9, 3.6))
+    fig, axes = plt.subplots(2, 2, figsize=(9, 6.4))
+    a, b, c, d = axes.ravel()
     curves = {"force": "max |F_i| / ⟨|F_c|⟩", "torque": "max |τ_i| / (⟨|F_c|⟩ R)",
               "stress": "cell residual", "pressure": "|p_int/p − 1|", "shear": "τ_max / p"}
     series = {"force": h["force"], "torque": h.get("torque"), "stress": h["stress"],
@@ -76,12 +99,102 @@ def _history(plt, data, path):
             a.loglog(t[ok], y[ok], label=label, lw=1.2)
     a.set_xlabel("wall time (s)")
     a.set_ylabel("residual (dimensionless)")
-    a.legend(loc="lower left")
-    b.plot(np.asarray(h["iteration"]), np.asarray(h["density"]), lw=1.2, color="k")
-    b.set_xscale("symlog", linthresh=10)
-    b.set_xlabel("iteration")
-    b.set_ylabel("packing fraction φ")
+    a.legend(loc="lower left", fontsize=7)
+    it = _iteration_axis(h)
+    pos = it > 0
+    panels = [(b, "density", "packing fraction φ", "k"),
+              (c, "pressure_ratio", "p_int / p_ext", "tab:blue"),
+              (d, "enthalpy", "enthalpy H (Y · length³)", "tab:red")]
+    for ax, key, label, color in panels:
+        y = np.asarray(h[key], dtype=float)
+        ok = pos & np.isfinite(y)
+        ax.plot(it[ok], y[ok], lw=1.2, color=color)
+        ax.set_xscale("log")
+        ax.set_xlabel("iteration")
+        ax.set_ylabel(label)
+    c.axhline(1.0, color="0.5", lw=0.8, ls="--")
+    yh = np.asarray(h["enthalpy"], dtype=float)[pos]
+    if yh.size and np.all(yh[np.isfinite(yh)] > 0):
+        d.set_yscale("log")
     return fig
+
+
+def _angles(plt, data, path):
+    a = data.get("analysis", {}).get("face-contacts")
+    if a is None or not a.get("applicable", True) or "kde_density" not in a:
+        raise ValueError(f"{path}: no /analysis/face-contacts angle distribution — run "
+                         f"`granular analyze {path} face-contacts` first (polyhedra only)")
+    grid = np.asarray(a["kde_theta_deg"], dtype=float)
+    dens = np.asarray(a["kde_density"], dtype=float)
+    theta = np.asarray(a.get("theta_deg", []), dtype=float)
+    theta = theta[np.isfinite(theta)]
+    fig, ax = plt.subplots(figsize=(5.5, 3.8))
+    if theta.size:
+        ax.hist(theta, bins=np.linspace(0, grid.max(), 46), density=True, color="0.8",
+                label=f"{theta.size} contacts")
+    ax.plot(grid, dens, color="k", lw=1.3,
+            label=f"KDE (bandwidth {float(a.get('kde_bandwidth_deg', float('nan'))):.2g}°)")
+    thr = float(a.get("angle_deg", 1.0))
+    ax.axvline(thr, color="tab:red", ls="--", lw=1.0,
+               label=f"face–face: θ < {thr:g}° (⟨Z_ff⟩ = {float(a.get('Z_ff', float('nan'))):.2f})")
+    ax.set_xlim(0, grid.max())
+    ax.set_xlabel("face alignment angle θ (degrees)")
+    ax.set_ylabel("probability density (1/degree)")
+    ax.legend(fontsize=8)
+    return fig
+
+
+def plot_sweep(folder: str | Path, x: str = "grains.0.shape.s",
+               ys: tuple[str, ...] = ("face-contacts.Z_ff", "density"),
+               out: str | Path | None = None, labels: dict | None = None) -> dict:
+    """A sweep-level figure from ``folder/summary.csv``: each column of ``ys`` against ``x``.
+
+    Points sharing an ``x`` (the seeds) are averaged; error bars are the sample
+    standard deviation over them.  Failed points (empty cells) are left out.
+    Writes ``out`` (default ``folder/sweep.png``) and returns ``{"out", "x",
+    "series": {y: [(x, mean, std, n), ...]}}``.
+    """
+    import csv
+
+    folder = Path(folder)
+    rows = list(csv.DictReader(open(folder / "summary.csv")))
+    if not rows:
+        raise ValueError(f"{folder}: empty summary.csv")
+    for key in (x, *ys):
+        if key not in rows[0]:
+            raise ValueError(f"{folder}/summary.csv: no column {key!r}")
+
+    def num(v):
+        try:
+            return float(v)
+        except (TypeError, ValueError):
+            return float("nan")
+
+    labels = {"grains.0.shape.s": "shape parameter s", "face-contacts.Z_ff": "⟨Z_ff⟩",
+              "density": "packing fraction φ", "nematic.S2": "S2", **(labels or {})}
+    series = {}
+    for y in ys:
+        groups: dict[float, list[float]] = {}
+        for r in rows:
+            xv, yv = num(r[x]), num(r[y])
+            if np.isfinite(xv) and np.isfinite(yv):
+                groups.setdefault(xv, []).append(yv)
+        series[y] = [(xv, float(np.mean(v)), float(np.std(v, ddof=1)) if len(v) > 1 else 0.0, len(v))
+                     for xv, v in sorted(groups.items())]
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, len(ys), figsize=(4.2 * len(ys), 3.6), squeeze=False)
+    for ax, y in zip(axes[0], ys):
+        pts = np.array([p[:3] for p in series[y]]).reshape(-1, 3)
+        ax.errorbar(pts[:, 0], pts[:, 1], yerr=pts[:, 2], fmt="o-", color="k", ms=4, capsize=3, lw=1.0)
+        ax.set_xlabel(labels.get(x, x))
+        ax.set_ylabel(labels.get(y, y))
+    n_seeds = max((p[3] for s in series.values() for p in s), default=0)
+    fig.suptitle(f"{folder.name}: {len(rows)} points (up to {n_seeds} per {labels.get(x, x)})", fontsize=10)
+    fig.tight_layout()
+    out = Path(out) if out is not None else folder / "sweep.png"
+    fig.savefig(out)
+    plt.close(fig)
+    return {"out": str(out), "x": x, "series": series}
 
 
 def _rdf(plt, data, path):

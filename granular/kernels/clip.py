@@ -826,8 +826,30 @@ def overlap_pair_loop(voff, verts, foff, normals, offsets, goff, gvmap, gnbr, gf
         dy = positions[j, 1] - positions[i, 1] + (cell[1, 0] * n0 + cell[1, 1] * n1 + cell[1, 2] * n2)
         dz = positions[j, 2] - positions[i, 2] + (cell[2, 0] * n0 + cell[2, 1] * n1 + cell[2, 2] * n2)
         rr = sp_radius[si] + sp_radius[sj]
-        if dx * dx + dy * dy + dz * dz >= rr * rr:
+        d2 = dx * dx + dy * dy + dz * dz
+        if d2 >= rr * rr:
             continue
+        # Cheapest separating axis first: the centroid line.  If the supports of A along
+        # u = d/|d| and of B along -u do not reach each other, the pair is separated (any
+        # axis is a valid separating axis; strict "<" keeps touching pairs).  Rejects about
+        # half of the pairs whose bounding spheres overlap, at one dot product per vertex.
+        if d2 > 0.0:
+            inv = 1.0 / np.sqrt(d2)
+            ux = dx * inv
+            uy = dy * inv
+            uz = dz * inv
+            ha = -np.inf
+            for v in range(voff[si + 1] - voff[si]):
+                t = rv[i, v, 0] * ux + rv[i, v, 1] * uy + rv[i, v, 2] * uz
+                if t > ha:
+                    ha = t
+            hb = -np.inf
+            for v in range(voff[sj + 1] - voff[sj]):
+                t = -(rv[j, v, 0] * ux + rv[j, v, 1] * uy + rv[j, v, 2] * uz)
+                if t > hb:
+                    hb = t
+            if ha + hb < d2 * inv:
+                continue
         nord = separating_test(rv, rn, offsets,
                                i, voff[si + 1] - voff[si], foff[si], foff[si + 1] - foff[si],
                                sp_radius[si], rin[si],
