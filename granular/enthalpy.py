@@ -30,7 +30,7 @@ from .kernels.cell3 import (floored_inverse_stiffness, geometry, max_displacemen
                             metric_derivative, spectral_radius_sym)
 from .kernels.rotation import compose_rotvec, rotvec_gradient
 from .optimizers.base import Check
-from .state import State, symmetric_sqrt
+from .state import State
 
 
 @dataclass

@@ -1,10 +1,8 @@
 """The stage loop of a run: minimizations, history, checkpoints, resume, summary."""
 from __future__ import annotations
 
-import json
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 

@@ -1,8 +1,6 @@
 """Build a run from a spec and carry it out: stages, history, checkpoints, summary."""
 from __future__ import annotations
 
-import json
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -183,9 +181,8 @@ class Simulation:
 
 
 def _pairs(problem, state):
-    pl = problem.broad_phase_pairs(state) if hasattr(problem, "broad_phase_pairs") else None
-    if pl is None:
-        pl = problem.verlet.broad_phase.pairs(state.fractional, state.cell, problem.radii, 0.0)
+    """All pairs within interaction range (no skin) of ``state``, from the problem's broad phase."""
+    pl = problem.verlet.broad_phase.pairs(state.fractional, state.cell, problem.radii, 0.0)
     return pl.i, pl.j, pl.shift
 
 

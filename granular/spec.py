@@ -17,7 +17,6 @@ pressure of 1e-4 with ``modulus`` 1 is the paper's ``p = 1e-4 Y``).
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
 from typing import Annotated, Any, Literal, Union
 

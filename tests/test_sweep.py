@@ -275,8 +275,8 @@ def test_values_replace_objects_and_names_are_safe():
 
 @pytest.mark.parametrize("path", sorted(SWEEPS.glob("*.json")), ids=lambda p: p.name)
 def test_examples_expand(path):
-    _, points = load_sweep(path)
-    assert len(points) >= 4
+    _, points = load_sweep(path)      # every point validated as a run spec
+    assert points and len({p.name for p in points}) == len(points)
 
 
 # --------------------------------------------------------------------------- CLI
