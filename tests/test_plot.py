@@ -104,3 +104,23 @@ def test_plot_sweep_means_and_spreads_over_seeds(tmp_path):
     assert z[0][2] == pytest.approx(0.1414, rel=1e-3)
     with pytest.raises(ValueError, match="no column"):
         plot_sweep(tmp_path, ys=("nematic.S2",))
+
+
+def test_shear_figure_draws_per_stage_face_contacts_and_order(tmp_path):
+    from granular.export.plot import _stage_series, plot_file
+
+    spec = {"seed": 2, "grains": [{"shape": {"kind": "cube"}, "count": 8}],
+            "stress": {"pressure": 1e-3}, "convergence": {"force": 1e-5, "stress": 1e-5},
+            "protocol": {"kind": "shear-ramp", "max_ratio": 0.01, "steps": 2, "back": False},
+            "analyses": [{"kind": "face-contacts"}, {"kind": "nematic"}]}
+    sp = tmp_path / "ramp.json"
+    sp.write_text(json.dumps(spec))
+    run = tmp_path / "ramp.h5"
+    subprocess.run(CLI + ["run", str(sp), "--out", str(run), "--quiet"], check=False)
+    from granular.io.hdf5 import read_run
+
+    z = _stage_series(read_run(run), "face-contacts.Z_ff")
+    assert z is not None and len(z) >= 2
+    out = tmp_path / "ramp.png"
+    assert plot_file(run, out, "shear")["kind"] == "shear"
+    assert _is_png(out)

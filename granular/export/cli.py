@@ -9,6 +9,9 @@ from pathlib import Path
 
 _SUFFIX = {".gsd": "gsd", ".xyz": "xyz", ".extxyz": "xyz"}
 
+#: The figures of ``granular plot`` (drawn by :mod:`granular.export.plot`).
+FIGURES = ("history", "rdf", "shear", "ladder", "angles")
+
 
 def cmd_export(args) -> int:
     fmt = args.format
@@ -74,6 +77,6 @@ def register(sub) -> None:
     p = sub.add_parser("plot", help="figures of a run file: convergence history, g(r), shear path, "
                                     "pressure ladder")
     p.add_argument("run", metavar="RUN.h5")
-    p.add_argument("figure", nargs="?", default="history", choices=("history", "rdf", "shear", "ladder"))
+    p.add_argument("figure", nargs="?", default="history", choices=FIGURES)
     p.add_argument("--out", required=True, metavar="FIG.png", help="PNG, PDF or SVG")
     p.set_defaults(func=cmd_plot)

@@ -6,7 +6,8 @@
   iteration on a log iteration axis (iterations counted across stages).
 * ``rdf``: g(r) from ``/analysis/rdf`` (run ``granular analyze RUN.h5 rdf`` first).
 * ``shear``: a shear protocol's path — Δτ/p against shear strain (the Lissajous
-  curve) and the volumetric strain against pseudo-time.
+  curve) and the volumetric strain against pseudo-time, and (like paper Fig. 6) ⟨Z_ff⟩
+  and S2 per step where the protocol stored the analyses at every stage.
 * ``ladder``: a pressure ladder — density against mean contact depth with the
   extrapolation to zero depth.
 * ``angles``: the face–face alignment-angle distribution of ``/analysis/face-contacts``
@@ -26,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-KINDS = ("history", "rdf", "shear", "ladder", "angles")
+from .cli import FIGURES as KINDS  # noqa: E402  (one list for the CLI and the plotter)
 
 
 def _pyplot():
@@ -210,13 +211,27 @@ def _rdf(plt, data, path):
     return fig
 
 
+def _stage_series(data, key):
+    """A per-stage scalar (e.g. ``face-contacts.Z_ff``, stored when the protocol runs the
+    analyses at every stage), in stage order; ``None`` when absent."""
+    stages = data.get("stages", {})
+    rows = [stages[str(k)] for k in range(len(stages)) if str(k) in stages]
+    vals = [r.get(key) for r in rows]
+    if len(rows) < 2 or all(v is None for v in vals):
+        return None
+    return np.array([np.nan if v is None else float(v) for v in vals])
+
+
 def _shear(plt, data, path):
     if "shear_strain" not in data:
         raise ValueError(f"{path}: not a shear-protocol run (no shear_strain in the summary)")
     eps = np.asarray(data["shear_strain"], dtype=float)
     dtau = np.asarray(data["shear_stress"], dtype=float) / float(data["pressure_ext"])
     vol = np.asarray(data["volumetric_strain"], dtype=float)
-    fig, (a, b) = plt.subplots(1, 2, figsize=(9, 3.6))
+    zff, s2 = _stage_series(data, "face-contacts.Z_ff"), _stage_series(data, "nematic.S2")
+    third = zff is not None or s2 is not None
+    fig, axes = plt.subplots(1, 3 if third else 2, figsize=(13 if third else 9, 3.6))
+    a, b = axes[0], axes[1]
     a.plot(eps, dtau, "o-", ms=3, lw=1.0, color="k")
     a.set_xlabel("shear strain ε_xy")
     a.set_ylabel("Δτ_xy / p")
@@ -228,7 +243,25 @@ def _shear(plt, data, path):
     b.plot(t, vol, "o-", ms=3, lw=1.0, color="tab:blue", label="ε_v = V/V0 − 1")
     b.set_xlabel("pseudo-time step")
     b.set_ylabel("volumetric strain")
-    b.legend()
+    b2 = b.twinx()
+    b2.plot(t, dtau, "-", lw=0.8, color="0.5", label="Δτ_xy / p")
+    b2.set_ylabel("Δτ_xy / p", color="0.4")
+    b2.grid(False)
+    b.legend(loc="upper left")
+    if third:
+        # like paper Fig. 6: ⟨Z_ff⟩ and S2 along the stress path (stage 0 = the jammed state)
+        c = axes[2]
+        tt = np.arange(0, len(eps) + 1)
+        if zff is not None:
+            c.plot(tt, zff[:len(tt)], "o-", ms=3, lw=1.0, color="tab:green", label="⟨Z_ff⟩")
+        c.set_xlabel("pseudo-time step (0 = jammed)")
+        c.set_ylabel("⟨Z_ff⟩")
+        if s2 is not None:
+            c2 = c.twinx()
+            c2.plot(tt, s2[:len(tt)], "s--", ms=3, lw=1.0, color="tab:purple", label="S2")
+            c2.set_ylabel("nematic S2", color="tab:purple")
+            c2.grid(False)
+        c.legend(loc="upper left")
     return fig
 
 
