@@ -86,7 +86,8 @@ class EnthalpyProblem:
     Parameters
     ----------
     state : State
-        Starting configuration (its cell is made symmetric first).
+        Starting configuration (its lattice basis is reduced and its cell made symmetric first:
+        same packing, least skewed basis).
     potential : Potential
     broad_phase : BroadPhase
     cell : Cell
@@ -102,7 +103,12 @@ class EnthalpyProblem:
     def __init__(self, state: State, potential, broad_phase, cell, pressure: float,
                  deviatoric=None, limits: StepLimits | None = None,
                  tolerances: Tolerances | None = None):
-        state = state.symmetrized()
+        reduced = state.reduced() if getattr(cell, "basis_independent", False) else state
+        state = reduced.symmetrized()
+        # h_reduced = R h_sym: the symmetric parametrization may rotate the packing rigidly;
+        # a deviatoric stress given in the caller's frame is rotated with it.
+        self.frame_rotation = (np.eye(3) if np.array_equal(reduced.cell, state.cell)
+                               else reduced.cell @ np.linalg.inv(state.cell))
         self.state0 = state
         self.potential = potential
         self.cell = cell
@@ -130,6 +136,9 @@ class EnthalpyProblem:
         self.h0 = state.cell.copy()
         self.V0 = float(np.sqrt(np.linalg.det(g0)))
         tau = np.zeros((3, 3)) if deviatoric is None else np.asarray(deviatoric, dtype=float)
+        Rf = self.frame_rotation
+        if not np.array_equal(Rf, np.eye(3)):
+            tau = Rf.T @ tau @ Rf
         h0inv = np.linalg.inv(self.h0)
         self.T = 0.5 * self.V0 * h0inv @ tau @ h0inv.T
         self.deviatoric = tau

@@ -91,6 +91,39 @@ class State:
                      None if self.orientations is None else self.orientations.copy(),
                      self.species.copy(), list(self.shapes))
 
+    def reduced(self) -> "State":
+        """The same packing in a reduced (least skewed) lattice basis ``h M``.
+
+        ``M`` is integer and unimodular (det +1), found by greedy pairwise (Lagrange/Gauss)
+        reduction of the lattice vectors; lattice coordinates become ``M⁻¹ s``, Cartesian
+        positions and orientations are unchanged.  Strongly skewed cells (after a long shear
+        path, or given by a user) otherwise cost precision: ``r = h s`` loses digits when
+        the lattice vectors are many grain sizes long.
+        """
+        h = self.cell.copy()
+        M = np.eye(3, dtype=np.int64)
+        for _ in range(100):
+            changed = False
+            for a in range(3):
+                for b in range(3):
+                    if a == b:
+                        continue
+                    k = int(np.rint(h[:, a] @ h[:, b] / (h[:, b] @ h[:, b])))
+                    if k != 0:
+                        h[:, a] -= k * h[:, b]
+                        M[:, a] -= k * M[:, b]
+                        changed = True
+            if not changed:
+                break
+        if np.array_equal(M, np.eye(3, dtype=np.int64)):
+            return self.copy()
+        if round(np.linalg.det(M)) < 0:  # keep the handedness
+            M[:, 2] *= -1
+        h = self.cell @ M
+        s_new = np.linalg.solve(M.astype(float), self.fractional.T).T
+        return State(h, s_new, None if self.orientations is None else self.orientations.copy(),
+                     self.species.copy(), list(self.shapes))
+
     def symmetrized(self) -> "State":
         """The same packing with a symmetric cell matrix ``h = (hᵀh)^(1/2)``.
 

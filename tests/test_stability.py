@@ -653,3 +653,21 @@ def test_coincident_centres_explained_by_the_runner(tmp_path):
     r = granular.run(data)
     assert r.summary["converged"] is False
     assert "coincident centroids" in r.summary["message"]
+
+
+def test_lattice_reduction_keeps_the_packing():
+    """State.reduced: an integer unimodular change of basis that leaves every Cartesian
+    position (and the lattice) unchanged and undoes a strong twist."""
+    rng = np.random.default_rng(7)
+    M = np.array([[1, 3, -2], [0, 1, 4], [0, 0, 1]])
+    shapes = [granular.shapes.create("sphere", diameter=1.0)]
+    st = State(np.diag([5.0, 6.0, 7.0]) @ M, rng.random((12, 3)), None, np.zeros(12, int), shapes)
+    r = st.reduced()
+    np.testing.assert_allclose(r.positions, st.positions, atol=1e-12)
+    assert abs(abs(np.linalg.det(r.cell)) - abs(np.linalg.det(st.cell))) < 1e-9
+    Mr = np.linalg.solve(st.cell, r.cell)
+    np.testing.assert_allclose(Mr, np.rint(Mr), atol=1e-9)
+    assert round(np.linalg.det(Mr)) == 1
+    np.testing.assert_allclose(np.sort(np.linalg.norm(r.cell, axis=0)), [5.0, 6.0, 7.0], atol=1e-9)
+    again = r.reduced()
+    np.testing.assert_array_equal(again.cell, r.cell)

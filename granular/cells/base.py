@@ -29,6 +29,10 @@ class Cell(Plugin, ABC):
     minimization) by :meth:`bind`; fixed entries keep their reference values.
     """
 
+    #: Whether the strategy means the same thing in any lattice basis of the same cell (then
+    #: the problem may reduce a strongly skewed basis).  A mask of metric entries does not.
+    basis_independent: bool = False
+
     def bind(self, g_ref: np.ndarray) -> None:
         """Fix the reference metric (shape (3, 3), symmetric positive definite)."""
         self.g_ref = np.array(g_ref, dtype=float)

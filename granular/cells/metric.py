@@ -113,6 +113,7 @@ class VariableCell(Cell):
     """
 
     Params = VariableParams
+    basis_independent = True
 
     def bind(self, g_ref):
         super().bind(g_ref)
@@ -175,6 +176,7 @@ class FixedShapeCell(Cell):
     """Volume only: ``g = c·g_ref`` with one free scale ``c`` (shape kept)."""
 
     Params = FixedShapeParams
+    basis_independent = True
 
     @property
     def n_variables(self) -> int:
@@ -210,6 +212,7 @@ class FixedCell(Cell):
     """No cell variables: isochoric minimization of ``U`` in the reference cell."""
 
     Params = FixedParams
+    basis_independent = True
 
     @property
     def n_variables(self) -> int:
