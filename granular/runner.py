@@ -173,8 +173,8 @@ def execute(sim, out=None, progress=False, resume=False) -> RunResult:
             totals["evaluations"] = base_eval + problem.evaluations
             if stop_reason[0] and not result.converged:
                 result.message = stop_reason[0]
-            elif not result.converged and problem.coincident_pairs(result.x):
-                result.message = (f"{problem.coincident_pairs(result.x)} pairs of grains have coincident "
+            elif not result.converged and (n_coincident := problem.coincident_pairs(result.x)):
+                result.message = (f"{n_coincident} pairs of grains have coincident "
                                   "centroids: a symmetric stationary point of the energy, not an "
                                   "equilibrium; perturb the initial state")
             summary_k = sim.stage_summary(problem, result.x, result)

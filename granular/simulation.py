@@ -43,16 +43,6 @@ class RunResult:
     analysis: dict = field(default_factory=dict)
 
 
-@dataclass
-class _Progress:
-    """Mutable run bookkeeping shared by the stage loop and the observer."""
-
-    iterations: int = 0
-    evaluations: int = 0
-    wall_offset: float = 0.0
-    rows: list = field(default_factory=list)
-
-
 class Simulation:
     """The objects a run spec names, ready to run.
 

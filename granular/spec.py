@@ -183,16 +183,7 @@ class RunSpec(Strict):
     @classmethod
     def from_file(cls, path: str | Path) -> "RunSpec":
         """Read and validate a JSON spec; errors name the file."""
-        path = Path(path)
-        try:
-            text = path.read_text()
-        except OSError as exc:
-            raise SpecError(f"{path}: cannot read: {exc.strerror}") from None
-        try:
-            data = json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise SpecError(f"{path}: not valid JSON: {exc}") from None
-        return cls.from_data(data, source=str(path))
+        return cls.from_data(read_json(path), source=str(path))
 
     @classmethod
     def from_data(cls, data: Any, source: str = "spec") -> "RunSpec":
@@ -209,6 +200,19 @@ class RunSpec(Strict):
 
 class SpecError(ValueError):
     """A run spec is invalid; the message names the file and field."""
+
+
+def read_json(path: str | Path):
+    """The JSON data of a spec file; a :class:`SpecError` naming the file if it cannot be read."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise SpecError(f"{path}: cannot read: {exc.strerror}") from None
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise SpecError(f"{path}: not valid JSON: {exc}") from None
 
 
 def format_errors(exc: ValidationError, source: str) -> str:
@@ -251,7 +255,6 @@ def run_spec_schema() -> dict:
 
 
 def _replace_plugin_refs(schema: dict) -> None:
-    mapping = {"grains": None}
     props = schema["properties"]
     for field, name in [("potential", "PotentialEntry"), ("cell", "CellEntry"), ("optimizer", "OptimizerEntry"),
                         ("protocol", "ProtocolEntry"), ("broad_phase", "BroadPhaseEntry")]:
@@ -265,4 +268,3 @@ def _replace_plugin_refs(schema: dict) -> None:
     props["analyses"] = {"type": "array", "items": {"$ref": "#/$defs/AnalysisEntry"}, "default": []}
     gs = schema["$defs"]["GrainSpec"]["properties"]
     gs["shape"] = {"$ref": "#/$defs/ShapeEntry"}
-    del mapping

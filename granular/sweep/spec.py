@@ -35,7 +35,7 @@ from typing import Any, Literal
 
 from pydantic import Field, ValidationError, field_validator, model_validator
 
-from ..spec import RunSpec, SpecError, Strict, format_errors
+from ..spec import read_json, RunSpec, SpecError, Strict, format_errors
 
 __all__ = ["SweepSpec", "Point", "load_sweep", "expand", "point_name", "set_path"]
 
@@ -255,14 +255,7 @@ def load_sweep(spec: "SweepSpec | dict | str | Path", source: str | None = None)
         path = Path(spec)
         source = source or str(path)
         root = path.parent
-        try:
-            text = path.read_text()
-        except OSError as exc:
-            raise SpecError(f"{path}: cannot read: {exc.strerror}") from None
-        try:
-            spec = json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise SpecError(f"{path}: not valid JSON: {exc}") from None
+        spec = read_json(path)
     source = source or "sweep"
     if not isinstance(spec, SweepSpec):
         try:
