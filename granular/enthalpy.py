@@ -104,6 +104,8 @@ class EnthalpyProblem:
                  deviatoric=None, limits: StepLimits | None = None,
                  tolerances: Tolerances | None = None):
         reduced = state.reduced() if getattr(cell, "basis_independent", False) else state
+        # the caller's lattice basis is h_caller = h_reduced · basis (integer, unimodular)
+        self.basis = np.rint(np.linalg.solve(reduced.cell, state.cell)).astype(np.int64)
         state = reduced.symmetrized()
         # h_reduced = R h_sym: the symmetric parametrization may rotate the packing rigidly;
         # a deviatoric stress given in the caller's frame is rotated with it.
@@ -181,9 +183,16 @@ class EnthalpyProblem:
         return q
 
     def state(self, x: np.ndarray) -> State:
-        """The packing at ``x``."""
+        """The packing at ``x`` in the problem's own frame and (reduced) lattice basis,
+        the one its broad phase and lattice shifts refer to."""
         s, omega, g, h = self.unpack(x)
         return State(h, s.copy(), self.orientations(omega), self.species.copy(), list(self.shapes))
+
+    def caller_state(self, x: np.ndarray) -> State:
+        """The packing at ``x`` in the frame and lattice basis of the state the problem
+        was built from (lattice reduction and the symmetric cell are internal), so that
+        successive minimizations of a protocol share one frame for stresses and strains."""
+        return self.state(x).transformed(self.frame_rotation, self.basis)
 
     # -- the Problem protocol ---------------------------------------------
     def _evaluate(self, x: np.ndarray):
@@ -298,7 +307,8 @@ class EnthalpyProblem:
     def snapshot(self) -> dict:
         """Internal references a checkpoint needs to continue bit-for-bit."""
         snap = {"g_ref": self.cell.g_ref.copy(), "h0": self.h0.copy(), "T": self.T.copy(),
-                "V0": self.V0, "evaluations": self.evaluations, "verlet": self.verlet.snapshot()}
+                "V0": self.V0, "evaluations": self.evaluations, "verlet": self.verlet.snapshot(),
+                "basis": self.basis.copy(), "frame_rotation": np.array(self.frame_rotation, dtype=float)}
         if self.n_rot:
             snap["q_ref"] = self.q_ref.copy()
             snap["q_full"] = self.q_full.copy()
@@ -311,6 +321,9 @@ class EnthalpyProblem:
         self.T = np.asarray(snap["T"], dtype=float)
         self.V0 = float(snap["V0"])
         self.evaluations = int(snap["evaluations"])
+        if "basis" in snap:  # checkpoints written before the caller frame was kept lack them
+            self.basis = np.asarray(snap["basis"]).astype(np.int64)
+            self.frame_rotation = np.asarray(snap["frame_rotation"], dtype=float)
         if self.n_rot:
             self.q_ref = np.asarray(snap["q_ref"], dtype=float)
             self.q_full = np.asarray(snap["q_full"], dtype=float)

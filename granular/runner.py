@@ -8,6 +8,7 @@ import numpy as np
 
 from .io import hdf5
 from .simulation import HISTORY_COLUMNS, RunResult
+from .state import State
 
 SUMMARY_KEYS = ("n_grains", "density", "pressure_ext", "pressure_ratio", "max_shear_ratio",
                 "iterations", "evaluations", "wall_time_s", "converged")
@@ -152,7 +153,7 @@ def execute(sim, out=None, progress=False, resume=False) -> RunResult:
                     snap = getattr(info, "snapshot", None)
                     if snap is not None:
                         ck["optimizer"] = snap()
-                    save(False, problem.state(info.x), ck)
+                    save(False, problem.caller_state(info.x), ck)
                 if conv.max_wall_time_s is not None and now - t_start > conv.max_wall_time_s:
                     stop_reason[0] = f"wall time limit {conv.max_wall_time_s} s reached"
                     return True
@@ -179,7 +180,15 @@ def execute(sim, out=None, progress=False, resume=False) -> RunResult:
                                   "equilibrium; perturb the initial state")
             summary_k = sim.stage_summary(problem, result.x, result)
             summary_k["label"] = stage.label
-            state = problem.state(result.x)
+            state = problem.caller_state(result.x)
+            prev = stage_states[-1] if stage_states else None
+            if prev is not None and "fractional" in prev:
+                q_prev = prev.get("orientations")
+                previous = State(np.asarray(prev["cell_matrix"], dtype=float),
+                                 np.asarray(prev["fractional"], dtype=float),
+                                 None if q_prev is None else np.asarray(q_prev, dtype=float),
+                                 state.species, state.shapes)
+                summary_k.update(sim.protocol.stage_measures(previous, state))
             if sim.protocol.analyses_every_stage and sim.analyses:
                 for kind, res in run_analyses(sim, state, stage).items():
                     for key, val in res.items():

@@ -166,7 +166,7 @@ class Simulation:
             "stress_residual": res["stress"], "enthalpy": res["enthalpy"], "energy": res["energy"],
             "n_contacts": res["n_contacts"], "mean_contact_depth": depth,
             "contact_number": z_mean, "n_rattlers": int(n_rattlers),
-            "cell": state.cell.tolist(),
+            "cell": problem.caller_state(x).cell.tolist(),  # the protocol's frame and basis
         }
 
 

@@ -124,6 +124,34 @@ class State:
         return State(h, s_new, None if self.orientations is None else self.orientations.copy(),
                      self.species.copy(), list(self.shapes))
 
+    def transformed(self, rotation: np.ndarray, basis: np.ndarray) -> "State":
+        """The same packing seen in a rotated frame and another lattice basis.
+
+        Parameters
+        ----------
+        rotation : ndarray (3, 3)
+            Proper rotation ``R``: Cartesian positions become ``R r`` and orientations
+            ``R ∘ q``.
+        basis : ndarray (3, 3) of int
+            Unimodular ``M``: the cell becomes ``R h M`` and lattice coordinates ``M⁻¹ s``.
+
+        Returns
+        -------
+        State
+            The same grains (contacts, energies and densities unchanged).
+        """
+        R = np.asarray(rotation, dtype=float)
+        M = np.asarray(basis)
+        if M.dtype.kind not in "iu" or round(abs(np.linalg.det(M))) != 1:
+            raise ValueError(f"basis must be an integer unimodular matrix, got {M.tolist()}")
+        q = None if self.orientations is None else self.orientations.copy()
+        if q is not None and not np.array_equal(R, np.eye(3)):
+            from scipy.spatial.transform import Rotation
+            rot = Rotation.from_matrix(R) * Rotation.from_quat(q[:, [1, 2, 3, 0]])
+            q = rot.as_quat()[:, [3, 0, 1, 2]]
+        s = self.fractional if np.array_equal(M, np.eye(3)) else np.linalg.solve(M.astype(float), self.fractional.T).T
+        return State(R @ self.cell @ M, s.copy(), q, self.species.copy(), list(self.shapes))
+
     def symmetrized(self) -> "State":
         """The same packing with a symmetric cell matrix ``h = (hᵀh)^(1/2)``.
 

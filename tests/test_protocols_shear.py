@@ -4,7 +4,6 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
-import time
 
 import h5py
 import numpy as np
@@ -39,21 +38,58 @@ def test_oscillatory_shear_small_amplitude_is_elastic():
     # each step reached its stress: the internal shear stress follows Δτ
     for st, t in zip(r.stages[1:], dtau):
         assert st["converged"]
+    # elastic: the grains' non-affine motion is proportional to the stress step, no yield
+    step = np.abs(np.diff(np.concatenate([[0.0], dtau])))
+    rate = np.array(s["nonaffine_rms"]) / step
+    assert np.all(rate > 0) and rate.max() < 1.5 * rate.min(), rate
+    assert s["yield_step"] == -1
+
+
+def test_detect_yield_on_known_series():
+    from granular.protocols.shear import contraction_onset, detect_yield
+
+    tau = np.sin(np.linspace(0.3, 6.0, 20))                 # uneven steps, both signs
+    elastic = 0.7 * np.abs(np.diff(np.concatenate([[0.0], tau])))
+    assert detect_yield(tau, elastic, 5.0) is None
+    jump = elastic.copy()
+    jump[11] *= 8.0
+    assert detect_yield(tau, jump, 5.0) == 11
+    assert detect_yield(tau, jump, 10.0) is None
+    ramp = np.linspace(0.1, 1.0, 10)
+    vol = np.array([1, 2, 3, 4, 5, 4.5, 6, 7, 8, 9.0])
+    assert contraction_onset(ramp, vol) == 5
+    assert contraction_onset(ramp, np.arange(10.0)) is None
+
+
+def test_shear_ramp_detects_a_plastic_rearrangement():
+    """64 spheres sheared in steps of τ/p = 0.01: a plastic event near 0.04 moves the grains
+    by far more than the elastic steps; the strain, an independent signal, jumps there too."""
+    spec = RunSpec.from_data(_spheres(
+        protocol={"kind": "shear-ramp", "max_ratio": 0.06, "steps": 6, "back": False},
+        convergence={"force": 1e-8, "stress": 1e-8, "max_iterations": 20000}))
+    s = granular.run(spec).summary
+    k = s["yield_step"]
+    assert k > 1, s["nonaffine_rms"]
+    eps = np.array(s["shear_strain"])
+    de = np.abs(np.diff(np.concatenate([[0.0], eps])))
+    assert de[k - 1] > 5 * np.median(de[:k - 1])
+    moved = np.array(s["nonaffine_rms"])
+    assert moved[k - 1] > 5 * np.median(moved[:k - 1])
+    assert s["yield_stress_ratio"] == pytest.approx(0.01 * k)
+    assert s["shear_modulus"] > 0
 
 
 def test_shear_ramp_beyond_yield_stops_as_flowed():
     spec = RunSpec.from_data(_spheres(
         protocol={"kind": "shear-ramp", "max_ratio": 2.0, "steps": 4, "back": False},
         convergence={"force": 1e-8, "stress": 1e-8, "max_iterations": 3000}))
-    t = time.perf_counter()
     r = granular.run(spec)
-    elapsed = time.perf_counter() - t
     s = r.summary
     assert s["converged"] is False
     assert s["outcome"].startswith("flowed"), s["outcome"]
     assert len(r.stages) < 5  # stopped early, did not run the remaining steps
     assert np.all(np.isfinite(r.state.fractional)) and np.all(np.isfinite(r.state.cell))
-    assert elapsed < 120
+    assert s["iterations"] <= 3000 * len(r.stages)  # every stage ended within its budget
 
 
 def test_analyze_stores_results(tmp_path):

@@ -671,3 +671,57 @@ def test_lattice_reduction_keeps_the_packing():
     np.testing.assert_allclose(np.sort(np.linalg.norm(r.cell, axis=0)), [5.0, 6.0, 7.0], atol=1e-9)
     again = r.reduced()
     np.testing.assert_array_equal(again.cell, r.cell)
+
+
+@pytest.mark.parametrize("name", ["spheres", "tetrahedra"])
+def test_problem_hands_back_the_callers_frame_and_basis(jammed, name):
+    """The problem reduces the basis and makes the cell symmetric internally; caller_state
+    maps its variables back to the frame and basis it was given (positions, cell, lattice
+    coordinates, orientations), so a protocol's stages share one frame."""
+    spec, st, p = jammed[name]
+    R = rotation_matrix(np.random.default_rng(11))
+    tw = twin(st, UNIMODULAR)
+    st_in = tw.transformed(R, np.eye(3, dtype=int))
+    np.testing.assert_allclose(st_in.positions, st.positions @ R.T, atol=1e-10)
+    sim, pb = problem_of(spec, st_in, p)
+    assert not np.array_equal(pb.basis, np.eye(3, dtype=int))       # it did reduce
+    back = pb.caller_state(pb.x0)
+    scale = np.abs(st_in.cell).max()
+    np.testing.assert_allclose(back.cell, st_in.cell, atol=1e-12 * scale)
+    np.testing.assert_allclose(back.fractional, st_in.fractional, atol=1e-12 * scale)
+    np.testing.assert_allclose(back.positions, st_in.positions, atol=1e-12 * scale)
+    if st_in.orientations is not None:
+        dot = np.abs(np.einsum("ij,ij->i", back.orientations, st_in.orientations))
+        np.testing.assert_allclose(dot, 1.0, atol=1e-12)
+
+
+def test_run_keeps_the_spec_frame_and_basis(jammed, tmp_path):
+    """A run started from a strongly skewed basis ends in that basis (the cell deformed,
+    not re-based): h_in⁻¹ h_out is the identity up to the relaxation strain."""
+    spec0, st, p = jammed["spheres"]
+    tw = twin(st, UNIMODULAR)
+    spec = spec_of(SPHERES, 2 * p, convergence={"force": 1e-8, "stress": 1e-8},
+                   initial={"kind": "file", "path": write_initial(tmp_path / "twin.h5", spec0, tw)})
+    r = granular.run(spec)
+    assert r.summary["converged"], r.summary["message"]
+    F = np.linalg.solve(tw.cell, r.state.cell)
+    assert np.abs(F - np.eye(3)).max() < 0.05, F
+
+
+def test_shear_path_independent_of_the_starting_basis_and_frame(jammed, tmp_path):
+    """A shear ramp from the jammed packing, and from the same packing given in a skewed
+    or permuted basis: the same strains (the stress and the strains refer to the jammed state's basis,
+    whatever basis the minimizer works in)."""
+    spec0, st, p = jammed["spheres"]
+    eps = {}
+    cyclic = np.array([[0, 1, 0], [0, 0, 1], [1, 0, 0]])  # reduced but not symmetric: a frame rotation
+    for label, s in (("h", st), ("hM", twin(st, UNIMODULAR)), ("hP", twin(st, cyclic))):
+        spec = spec_of(SPHERES, p, convergence={"force": 1e-10, "stress": 1e-10},
+                       initial={"kind": "file", "path": write_initial(tmp_path / f"{label}.h5", spec0, s)},
+                       protocol={"kind": "shear-ramp", "max_ratio": 0.01, "steps": 2, "back": False})
+        r = granular.run(spec)
+        assert r.summary["converged"], r.summary["message"]
+        eps[label] = np.array(r.summary["shear_strain"])
+    assert np.abs(eps["h"]).max() > 1e-5                    # it did shear
+    for label in ("hM", "hP"):
+        np.testing.assert_allclose(eps[label], eps["h"], atol=1e-6 * np.abs(eps["h"]).max() + 1e-9)

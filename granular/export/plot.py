@@ -228,40 +228,56 @@ def _shear(plt, data, path):
     eps = np.asarray(data["shear_strain"], dtype=float)
     dtau = np.asarray(data["shear_stress"], dtype=float) / float(data["pressure_ext"])
     vol = np.asarray(data["volumetric_strain"], dtype=float)
+    moved = np.asarray(data.get("nonaffine_rms", []), dtype=float)
     zff, s2 = _stage_series(data, "face-contacts.Z_ff"), _stage_series(data, "nematic.S2")
-    third = zff is not None or s2 is not None
-    fig, axes = plt.subplots(1, 3 if third else 2, figsize=(13 if third else 9, 3.6))
-    a, b = axes[0], axes[1]
+    fourth = zff is not None or s2 is not None
+    fig, axes = plt.subplots(1, 4 if fourth else 3, figsize=(17 if fourth else 13, 3.6))
+    a, b, c = axes[0], axes[1], axes[2]
+    k = int(data.get("yield_step", -1))
+    t = np.arange(1, len(eps) + 1)
+    # (a) Lissajous curve (paper Fig. 4b)
     a.plot(eps, dtau, "o-", ms=3, lw=1.0, color="k")
     a.set_xlabel("shear strain ε_xy")
     a.set_ylabel("Δτ_xy / p")
-    k = int(data.get("yield_step", -1))
     if k > 0:
-        a.plot(eps[k - 1], dtau[k - 1], "r*", ms=10, label="yield")
+        a.plot(eps[k - 1], dtau[k - 1], "r*", ms=10, label=f"yield (step {k})")
         a.legend()
-    t = np.arange(1, len(eps) + 1)
-    b.plot(t, vol, "o-", ms=3, lw=1.0, color="tab:blue", label="ε_v = V/V0 − 1")
+    # (b) strains against pseudo-time, the applied stress behind (paper Fig. 4a)
+    b.plot(t, eps, "o-", ms=3, lw=1.0, color="k", label="ε_xy")
     b.set_xlabel("pseudo-time step")
-    b.set_ylabel("volumetric strain")
-    b2 = b.twinx()
-    b2.plot(t, dtau, "-", lw=0.8, color="0.5", label="Δτ_xy / p")
-    b2.set_ylabel("Δτ_xy / p", color="0.4")
-    b2.grid(False)
-    b.legend(loc="upper left")
-    if third:
+    b.set_ylabel("shear strain ε_xy")
+    bv = b.twinx()
+    bv.plot(t, vol, "s-", ms=3, lw=1.0, color="tab:blue", label="ε_v = V/V0 − 1")
+    bv.set_ylabel("volumetric strain ε_v", color="tab:blue")
+    bv.grid(False)
+    b.legend(handles=b.get_lines() + bv.get_lines(), loc="best")
+    # (c) the applied stress and the grains' non-affine motion per step (the yield signal)
+    c.plot(t, dtau, "-", lw=1.0, color="0.4", label="Δτ_xy / p")
+    c.set_xlabel("pseudo-time step")
+    c.set_ylabel("Δτ_xy / p")
+    if len(moved) == len(t) and np.all(np.isfinite(moved)) and np.all(moved > 0):
+        cm = c.twinx()
+        cm.semilogy(t, moved, "o", ms=3, color="tab:red", label="non-affine rms / (V/N)^⅓")
+        cm.set_ylabel("non-affine displacement per step", color="tab:red")
+        cm.grid(False)
+        if k > 0:
+            cm.plot(t[k - 1], moved[k - 1], "r*", ms=10)
+        c.legend(handles=c.get_lines() + cm.get_lines(), loc="best")
+    if fourth:
         # like paper Fig. 6: ⟨Z_ff⟩ and S2 along the stress path (stage 0 = the jammed state)
-        c = axes[2]
+        d = axes[3]
         tt = np.arange(0, len(eps) + 1)
         if zff is not None:
-            c.plot(tt, zff[:len(tt)], "o-", ms=3, lw=1.0, color="tab:green", label="⟨Z_ff⟩")
-        c.set_xlabel("pseudo-time step (0 = jammed)")
-        c.set_ylabel("⟨Z_ff⟩")
+            d.plot(tt, zff[:len(tt)], "o-", ms=3, lw=1.0, color="tab:green", label="⟨Z_ff⟩")
+        d.set_xlabel("pseudo-time step (0 = jammed)")
+        d.set_ylabel("⟨Z_ff⟩")
         if s2 is not None:
-            c2 = c.twinx()
-            c2.plot(tt, s2[:len(tt)], "s--", ms=3, lw=1.0, color="tab:purple", label="S2")
-            c2.set_ylabel("nematic S2", color="tab:purple")
-            c2.grid(False)
-        c.legend(loc="upper left")
+            d2 = d.twinx()
+            d2.plot(tt, s2[:len(tt)], "s--", ms=3, lw=1.0, color="tab:purple", label="S2")
+            d2.set_ylabel("nematic S2", color="tab:purple")
+            d2.grid(False)
+        d.legend(loc="upper left")
+    fig.tight_layout()
     return fig
 
 

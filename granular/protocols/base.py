@@ -49,6 +49,12 @@ class Protocol(Plugin, ABC):
         """Protocol-level figures from the per-stage summaries (default: none)."""
         return {}
 
+    def stage_measures(self, previous, current) -> dict:
+        """Scalars comparing a stage's final state with the previous stage's (both
+        :class:`~granular.state.State` in the run's frame and basis), stored in the
+        stage summary; default: none."""
+        return {}
+
     def should_stop(self, stage_results: list[dict]) -> str | None:
         """A reason to end the schedule early (e.g. the packing flowed), or ``None``."""
         return None

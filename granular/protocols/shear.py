@@ -13,6 +13,16 @@ strain is extension-positive; a positive ``Δτ_xy`` therefore drives ``ε_xy``
 negative, and the differential shear modulus is reported as
 ``G = -∂Δτ/∂ε`` (positive for a stable packing).
 
+Yield (plastic reorganization) is detected from the grains, not the strain: after
+each step the non-affine displacement of the grains since the previous step is
+measured (:func:`rearrangement`); an elastic step moves them in proportion to the
+stress step, a plastic event by a sizeable fraction of a grain, so the first step
+whose displacement per unit stress step exceeds ``yield_factor`` × the median of the
+earlier steps is the yield point (:func:`detect_yield`).  The onset of contraction
+after dilation, the paper's reading of cube yield (Fig. 6), is reported beside it.
+All stage states share the frame and lattice basis of the jammed state, so strains
+and displacements compare like with like.
+
 Each step's deviatoric stress is applied in reference-cell form against the
 cell at the start of that step, so the Cauchy stress reached differs from the
 target by O(strain increment × τ).
@@ -52,17 +62,85 @@ def strain_path(stage_results, component="xy"):
     return np.array(eps), np.array(vol)
 
 
-def detect_yield(stress, strain, factor):
-    """First step whose strain increment exceeds ``factor`` × the median increment
-    per unit stress increment of the loading so far (a plastic jump); ``None`` if none."""
-    ds = np.diff(np.concatenate([[0.0], stress]))
-    de = np.diff(np.concatenate([[0.0], strain]))
+def rearrangement(previous, current) -> dict:
+    """How far the grains moved, beyond the affine deformation of the cell, between two
+    stage states (the same grains, the same lattice basis).
+
+    Grain ``i`` keeps its lattice coordinates under an affine deformation, so its
+    non-affine displacement is ``u_i = h (s_i − s_i^prev)`` (minimum image, with ``h``
+    the current cell) less the mean over the grains (a rigid translation is a zero mode).
+
+    Parameters
+    ----------
+    previous, current : State
+
+    Returns
+    -------
+    dict
+        ``nonaffine_rms`` and ``nonaffine_max``: ``|u|`` over the grains in units of
+        the length per grain ``(V/N)^(1/3)``; ``rotation_rms`` (radians, grains with
+        orientations; 0 otherwise).
+    """
+    ds = current.fractional - previous.fractional
+    ds -= np.rint(ds)
+    u = ds @ current.cell.T
+    u -= u.mean(axis=0)
+    n = len(u)
+    length = (abs(np.linalg.det(current.cell)) / n) ** (1.0 / 3.0)
+    d = np.sqrt(np.einsum("ij,ij->i", u, u)) / length
+    rot = 0.0
+    q0, q1 = previous.orientations, current.orientations
+    if q0 is not None and q1 is not None and current.oriented.any():
+        m = current.oriented
+        dot = np.clip(np.abs(np.einsum("ij,ij->i", q0[m], q1[m])), 0.0, 1.0)
+        rot = float(np.sqrt(np.mean((2.0 * np.arccos(dot)) ** 2)))
+    return {"nonaffine_rms": float(np.sqrt(np.mean(d * d))), "nonaffine_max": float(d.max()),
+            "rotation_rms": rot}
+
+
+def detect_yield(stress, measure, factor):
+    """First step whose rearrangement per unit stress step exceeds ``factor`` × the median
+    of the steps before it (a plastic jump: an elastic step moves the grains in proportion
+    to the stress step); ``None`` if none.
+
+    Parameters
+    ----------
+    stress : array (K,)
+        Δτ after each step (any unit; steps of zero size are skipped).
+    measure : array (K,)
+        A rearrangement per step (e.g. ``nonaffine_rms``), ≥ 0.
+    factor : float
+        Threshold ratio, > 1.
+
+    Returns
+    -------
+    int or None
+        0-based index of the step.
+    """
+    ds = np.abs(np.diff(np.concatenate([[0.0], stress])))
     with np.errstate(divide="ignore", invalid="ignore"):
-        compliance = np.abs(de / ds)
-    for k in range(3, len(compliance)):
-        ref = np.median(compliance[:k][np.isfinite(compliance[:k])])
-        if np.isfinite(compliance[k]) and ref > 0 and compliance[k] > factor * ref:
+        rate = np.where(ds > 0, np.asarray(measure, dtype=float) / ds, np.nan)
+    for k in range(1, len(rate)):
+        before = rate[:k][np.isfinite(rate[:k])]
+        if not len(before) or not np.isfinite(rate[k]):
+            continue
+        ref = np.median(before)
+        if ref > 0 and rate[k] > factor * ref:
             return k
+    return None
+
+
+def contraction_onset(stress, volumetric):
+    """First step of the first loading branch (``|Δτ|`` growing from zero) at which the
+    volume shrinks after having dilated (the paper's reading of cube yield, Fig. 6);
+    ``None`` if none (0-based step index)."""
+    s = np.abs(np.concatenate([[0.0], stress]))
+    v = np.concatenate([[0.0], volumetric])
+    for k in range(2, len(s)):
+        if s[k] <= s[k - 1]:
+            break
+        if v[k - 1] > 0 and v[k] < v[k - 1]:
+            return k - 1
     return None
 
 
@@ -70,8 +148,9 @@ class ShearParams(Parameters):
     component: str = Field("xy", pattern="^(xy|xz|yz)$", description="Shear component varied.")
     shear_cell: dict = Field(default_factory=lambda: {"kind": "variable"},
                              description="Cell strategy during the shear steps.")
-    yield_factor: float = Field(5.0, gt=1, description="A strain increment this many times the "
-                                "running median compliance marks yield.")
+    yield_factor: float = Field(5.0, gt=1, description="Yield: the first step whose non-affine "
+                                "displacement per unit stress step exceeds this many times the "
+                                "median of the steps before it.")
     flow_strain: float = Field(0.3, gt=0, description="Stop ('flowed') beyond this shear strain.")
 
 
@@ -102,6 +181,9 @@ class OscillatoryShear(Protocol):
 
     def summarize(self, stage_results):
         return _shear_summary(self, stage_results)
+
+    def stage_measures(self, previous, current):
+        return rearrangement(previous, current)
 
     def should_stop(self, stage_results):
         return _flowed(self, stage_results)
@@ -135,6 +217,9 @@ class ShearRamp(Protocol):
     def summarize(self, stage_results):
         return _shear_summary(self, stage_results)
 
+    def stage_measures(self, previous, current):
+        return rearrangement(previous, current)
+
     def should_stop(self, stage_results):
         return _flowed(self, stage_results)
 
@@ -157,7 +242,9 @@ def _shear_summary(proto, results):
     pressure = results[0]["pressure_ext"]
     eps, vol = strain_path(results, proto.params.component)
     dtau = np.array(proto._dtau[1:len(results)])
-    k = detect_yield(dtau, eps, proto.params.yield_factor)
+    moved = np.array([r.get("nonaffine_rms", np.nan) for r in results[1:]], dtype=float)
+    k = detect_yield(dtau, moved, proto.params.yield_factor)
+    c = contraction_onset(dtau, vol)
     with np.errstate(divide="ignore", invalid="ignore"):
         # stresses are compression-positive (like the pressure) while the metric strain is
         # extension-positive, so a stable solid has dΔτ/dε < 0: G is reported positive.
@@ -165,7 +252,9 @@ def _shear_summary(proto, results):
     pre = G[: k if k is not None else len(G)]
     pre = pre[np.isfinite(pre)]
     return {"shear_steps": int(len(eps)), "shear_stress": dtau.tolist(), "shear_strain": eps.tolist(),
-            "volumetric_strain": vol.tolist(),
+            "volumetric_strain": vol.tolist(), "nonaffine_rms": moved.tolist(),
             "shear_modulus": float(np.median(pre)) if len(pre) else float("nan"),
             "yield_step": -1 if k is None else int(k + 1),
-            "yield_stress_ratio": float("nan") if k is None else float(dtau[k] / pressure)}
+            "yield_stress_ratio": float("nan") if k is None else float(dtau[k] / pressure),
+            "contraction_step": -1 if c is None else int(c + 1),
+            "contraction_stress_ratio": float("nan") if c is None else float(dtau[c] / pressure)}
