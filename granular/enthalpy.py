@@ -188,6 +188,15 @@ class EnthalpyProblem:
         s, omega, g, h = self.unpack(x)
         return State(h, s.copy(), self.orientations(omega), self.species.copy(), list(self.shapes))
 
+    def internal_stress(self, x: np.ndarray) -> np.ndarray:
+        """Internal stress ``σ_int = W / V`` (3, 3; energy/length³, compression-positive) at
+        ``x``, in the caller's frame (that of :meth:`caller_state`)."""
+        e = self._evaluate(x)
+        sigma = e["ev"].virial / e["V"]
+        sigma = 0.5 * (sigma + sigma.T)
+        Rf = self.frame_rotation
+        return sigma if np.array_equal(Rf, np.eye(3)) else Rf @ sigma @ Rf.T
+
     def caller_state(self, x: np.ndarray) -> State:
         """The packing at ``x`` in the frame and lattice basis of the state the problem
         was built from (lattice reduction and the symmetric cell are internal), so that

@@ -113,7 +113,7 @@ def execute(sim, out=None, progress=False, resume=False) -> RunResult:
     stopped = [None]
     try:
         for k in range(start_stage, len(stages)):
-            stage = stages[k]
+            stage = sim.protocol.resolve(k, stages[k], done)
             problem = sim.problem(state, stage.pressure, stage.deviatoric, stage.cell)
             x0 = problem.x0
             opt_state = None
@@ -219,7 +219,10 @@ def execute(sim, out=None, progress=False, resume=False) -> RunResult:
         summary["converged"] = False
     else:
         summary["outcome"] = "completed" if summary["converged"] else "not converged"
-    analysis = run_analyses(sim, state, stages[-1]) if sim.analyses else None
+    # the analyses see the stress of the stage that produced the final state
+    k_last = max(len(done) - 1, 0)
+    last_stage = sim.protocol.resolve(k_last, stages[k_last], done[:k_last])
+    analysis = run_analyses(sim, state, last_stage) if sim.analyses else None
     save(True, state, None, summary, analysis)
     hist = {c: np.asarray(v) for c, v in history.items()}
     result = RunResult(state.wrapped(), hist, summary, done, spec)

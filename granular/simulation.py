@@ -167,6 +167,7 @@ class Simulation:
             "n_contacts": res["n_contacts"], "mean_contact_depth": depth,
             "contact_number": z_mean, "n_rattlers": int(n_rattlers),
             "cell": problem.caller_state(x).cell.tolist(),  # the protocol's frame and basis
+            "stress_int": problem.internal_stress(x).tolist(),  # same frame
         }
 
 

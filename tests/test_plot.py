@@ -124,3 +124,17 @@ def test_shear_figure_draws_per_stage_face_contacts_and_order(tmp_path):
     out = tmp_path / "ramp.png"
     assert plot_file(run, out, "shear")["kind"] == "shear"
     assert _is_png(out)
+
+
+def test_plot_all_writes_every_figure_that_applies(tmp_path):
+    shear = _run(tmp_path, "shear", protocol={"kind": "shear-ramp", "max_ratio": 0.02, "steps": 3, "back": False},
+                 analyses=[{"kind": "rdf"}])
+    p = subprocess.run(CLI + ["plot", str(shear), "all", "--out", str(tmp_path / "figs")], capture_output=True,
+                       text=True)
+    assert p.returncode == 0, p.stderr
+    made = sorted(f.name for f in (tmp_path / "figs").iterdir())
+    assert made == ["shear-history.png", "shear-rdf.png", "shear-shear.png"], made
+    assert all(_is_png(tmp_path / "figs" / f) for f in made)
+    assert "ladder skipped" in p.stdout and "not a pressure-ladder run" in p.stdout
+    p = subprocess.run(CLI + ["plot", str(shear), "shear"], capture_output=True, text=True)
+    assert p.returncode == 2 and "--out" in p.stderr and "Traceback" not in p.stderr

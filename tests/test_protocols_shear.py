@@ -45,6 +45,25 @@ def test_oscillatory_shear_small_amplitude_is_elastic():
     assert s["yield_step"] == -1
 
 
+def test_shear_after_a_fixed_shape_jam_holds_the_jammed_stress():
+    """A fixed-shape cell jams with a residual shear stress (τ_max ≠ 0).  Sheared with the cell
+    free, the paper holds the other components at their *jammed* values: the packing then
+    stays put at the first small step, while referring the shear to the spec's (hydrostatic)
+    stress relaxes the residual shear at once, a strain many times larger."""
+    first = {}
+    for ref in ("jammed", "spec"):
+        spec = RunSpec.from_data(_spheres(cell={"kind": "fixed-shape"}, protocol={
+            "kind": "oscillatory-shear", "amplitude": 2e-3, "periods": 0.25, "steps_per_period": 8,
+            "reference": ref}))
+        r = granular.run(spec)
+        assert r.summary["outcome"] == "completed", r.summary["outcome"]
+        assert r.stages[0]["max_shear_ratio"] > 0.05          # the fixed-shape jam left shear stress
+        first[ref] = abs(r.summary["shear_strain"][0])
+        sigma = np.array(r.stages[0]["stress_int"])
+        assert np.trace(sigma) / 3 == pytest.approx(1e-3, rel=1e-5)
+    assert first["jammed"] < 0.2 * first["spec"], first
+
+
 def test_detect_yield_on_known_series():
     from granular.protocols.shear import contraction_onset, detect_yield
 

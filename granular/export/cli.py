@@ -5,12 +5,13 @@ handlers only.
 """
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 _SUFFIX = {".gsd": "gsd", ".xyz": "xyz", ".extxyz": "xyz"}
 
 #: The figures of ``granular plot`` (drawn by :mod:`granular.export.plot`).
-FIGURES = ("history", "rdf", "shear", "ladder", "angles")
+FIGURES = ("history", "rdf", "shear", "ladder", "angles", "all")
 
 
 def cmd_export(args) -> int:
@@ -46,8 +47,18 @@ def cmd_render(args) -> int:
 
 
 def cmd_plot(args) -> int:
-    from .plot import plot_file
+    from .plot import plot_all, plot_file
 
+    if args.figure == "all":
+        made = plot_all(args.run, args.out)
+        for res in made:
+            print(f"{args.run} → {res['out']}: {res['kind']}" if res["out"]
+                  else f"{args.run}: {res['kind']} skipped ({res['skipped']})")
+        return 0 if any(r["out"] for r in made) else 2
+    if args.out is None:
+        print(f"granular plot: --out FIG.png is required for the figure {args.figure!r} "
+              "(only 'all' writes beside the run file)", file=sys.stderr)
+        return 2
     res = plot_file(args.run, args.out, kind=args.figure)
     print(f"{args.run} → {res['out']}: {res['kind']}")
     return 0
@@ -77,6 +88,8 @@ def register(sub) -> None:
     p = sub.add_parser("plot", help="figures of a run file: convergence history, g(r), shear path, "
                                     "pressure ladder")
     p.add_argument("run", metavar="RUN.h5")
-    p.add_argument("figure", nargs="?", default="history", choices=FIGURES)
-    p.add_argument("--out", required=True, metavar="FIG.png", help="PNG, PDF or SVG")
+    p.add_argument("figure", nargs="?", default="history", choices=FIGURES,
+                   help="the figure (default: history); 'all': every figure the run has data for")
+    p.add_argument("--out", metavar="FIG.png", help="PNG, PDF or SVG; with 'all' a folder "
+                   "(default: beside the run file, as RUN-<figure>.png)")
     p.set_defaults(func=cmd_plot)

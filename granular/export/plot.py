@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -53,7 +54,7 @@ def plot_file(path: str | Path, out: str | Path, kind: str = "history") -> dict:
     """Draw the figure ``kind`` of the run file ``path`` into ``out`` (PNG, PDF or SVG)."""
     from ..io.hdf5 import read_run
 
-    if kind not in KINDS:
+    if kind not in KINDS or kind == "all":
         raise ValueError(f"plot: unknown figure {kind!r}; choose from {', '.join(KINDS)}")
     data = read_run(path)
     plt = _pyplot()
@@ -61,9 +62,39 @@ def plot_file(path: str | Path, out: str | Path, kind: str = "history") -> dict:
            "angles": _angles}[kind](plt, data, path)
     fig.suptitle(_title(data, path), fontsize=10)
     fig.tight_layout()
-    fig.savefig(out)
+    save_figure(fig, out)
     plt.close(fig)
     return {"out": str(out), "kind": kind}
+
+
+def save_figure(fig, out: str | Path, **kwargs) -> None:
+    """``fig.savefig`` written atomically (temporary file + rename); the format follows
+    the suffix of ``out`` (PNG, PDF, SVG, …)."""
+    from .gsd import _atomic
+
+    out = Path(out)
+    fmt = out.suffix.lstrip(".").lower() or "png"
+    with _atomic(out) as tmp:
+        fig.savefig(tmp, format=fmt, **kwargs)
+
+
+def plot_all(path: str | Path, out_dir: str | Path | None = None) -> list[dict]:
+    """Every figure that applies to the run file ``path``, as ``out_dir/<stem>-<kind>.png``
+    (default: beside the run file).  Figures the run has no data for (a ladder figure of a
+    hydrostatic run, g(r) without an RDF analysis) are skipped, and listed with the reason."""
+    path = Path(path)
+    out_dir = path.parent if out_dir is None else Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    done = []
+    for kind in KINDS:
+        if kind == "all":
+            continue
+        target = out_dir / f"{path.stem}-{kind}.png"
+        try:
+            done.append(plot_file(path, target, kind))
+        except ValueError as exc:  # not applicable to this run
+            done.append({"out": None, "kind": kind, "skipped": str(exc)})
+    return done
 
 
 def _iteration_axis(h):
@@ -147,11 +178,13 @@ def _angles(plt, data, path):
 
 def plot_sweep(folder: str | Path, x: str = "grains.0.shape.s",
                ys: tuple[str, ...] = ("face-contacts.Z_ff", "density"),
-               out: str | Path | None = None, labels: dict | None = None) -> dict:
+               out: str | Path | None = None, labels: dict | None = None,
+               keep: Callable[[dict], bool] | None = None) -> dict:
     """A sweep-level figure from ``folder/summary.csv``: each column of ``ys`` against ``x``.
 
     Points sharing an ``x`` (the seeds) are averaged; error bars are the sample
-    standard deviation over them.  Failed points (empty cells) are left out.
+    standard deviation over them.  Failed points (empty cells) are left out, and so
+    are the rows (dicts of the CSV's strings) for which ``keep`` returns False.
     Writes ``out`` (default ``folder/sweep.png``) and returns ``{"out", "x",
     "series": {y: [(x, mean, std, n), ...]}}``.
     """
@@ -161,6 +194,10 @@ def plot_sweep(folder: str | Path, x: str = "grains.0.shape.s",
     rows = list(csv.DictReader(open(folder / "summary.csv")))
     if not rows:
         raise ValueError(f"{folder}: empty summary.csv")
+    if keep is not None:
+        rows = [r for r in rows if keep(r)] or rows[:0]
+        if not rows:
+            raise ValueError(f"{folder}: keep() left no rows")
     for key in (x, *ys):
         if key not in rows[0]:
             raise ValueError(f"{folder}/summary.csv: no column {key!r}")
@@ -172,7 +209,8 @@ def plot_sweep(folder: str | Path, x: str = "grains.0.shape.s",
             return float("nan")
 
     labels = {"grains.0.shape.s": "shape parameter s", "face-contacts.Z_ff": "⟨Z_ff⟩",
-              "density": "packing fraction φ", "nematic.S2": "S2", **(labels or {})}
+              "density": "packing fraction φ", "nematic.S2": "S2", "jamming_density": "φ_J (ladder)",
+              **(labels or {})}
     series = {}
     for y in ys:
         groups: dict[float, list[float]] = {}
@@ -186,6 +224,8 @@ def plot_sweep(folder: str | Path, x: str = "grains.0.shape.s",
     fig, axes = plt.subplots(1, len(ys), figsize=(4.2 * len(ys), 3.6), squeeze=False)
     for ax, y in zip(axes[0], ys):
         pts = np.array([p[:3] for p in series[y]]).reshape(-1, 3)
+        each = np.array([(num(r[x]), num(r[y])) for r in rows]).reshape(-1, 2)
+        ax.plot(each[:, 0], each[:, 1], ".", color="0.6", ms=5, label="each run")
         ax.errorbar(pts[:, 0], pts[:, 1], yerr=pts[:, 2], fmt="o-", color="k", ms=4, capsize=3, lw=1.0)
         ax.set_xlabel(labels.get(x, x))
         ax.set_ylabel(labels.get(y, y))
@@ -193,20 +233,30 @@ def plot_sweep(folder: str | Path, x: str = "grains.0.shape.s",
     fig.suptitle(f"{folder.name}: {len(rows)} points (up to {n_seeds} per {labels.get(x, x)})", fontsize=10)
     fig.tight_layout()
     out = Path(out) if out is not None else folder / "sweep.png"
-    fig.savefig(out)
+    save_figure(fig, out)
     plt.close(fig)
     return {"out": str(out), "x": x, "series": series}
 
 
 def _rdf(plt, data, path):
-    a = data.get("analysis", {}).get("rdf")
-    if a is None:
-        raise ValueError(f"{path}: no /analysis/rdf — run `granular analyze {path} rdf` first")
+    analysis = data.get("analysis", {})
+    a, t = analysis.get("rdf"), analysis.get("translational-order")
     fig, ax = plt.subplots(figsize=(5, 3.6))
-    x = np.asarray(a.get("r_over_r_min", a["r"]))
+    if a is not None:
+        x = np.asarray(a.get("r_over_r_min", a["r"]))
+        ax.set_xlabel("r / R_min" if "r_over_r_min" in a else "r (length units)")
+    elif t is not None and "g" in t:  # the g(r) the translational order was computed from
+        a = t
+        x = np.asarray(t["r"]) / float(t["r_min"])
+        lo, hi = float(t["integration_lower"]) / t["r_min"], float(t["integration_upper"]) / t["r_min"]
+        ax.axvspan(lo, hi, color="tab:blue", alpha=0.08, label=f"T = {float(t['T']):.3f} over [{lo:g}, {hi:g}] R_min")
+        ax.set_xlabel("r / R_min (2 R_min: least centroid distance)")
+        ax.legend(loc="upper right")
+    else:
+        plt.close(fig)
+        raise ValueError(f"{path}: no /analysis/rdf — run `granular analyze {path} rdf` first")
     ax.plot(x, np.asarray(a["g"]), lw=1.2, color="k")
     ax.axhline(1.0, color="0.5", lw=0.8, ls="--")
-    ax.set_xlabel("r / R_min" if "r_over_r_min" in a else "r (length units)")
     ax.set_ylabel("g(r)")
     return fig
 

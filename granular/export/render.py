@@ -180,7 +180,9 @@ def render_state(state, out, *, values=None, categorical: bool = True, label: st
         sm = plt.cm.ScalarMappable(norm=norm, cmap=cmap)
         fig.colorbar(sm, ax=ax, shrink=0.6, label=label)
     out = Path(out)
-    fig.savefig(out, dpi=dpi)
+    from .plot import save_figure
+
+    save_figure(fig, out, dpi=dpi)
     plt.close(fig)
     return {"out": str(out), "n_grains": n, "n_faces": len(polys), "seconds": time.perf_counter() - t0}
 

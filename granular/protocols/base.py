@@ -44,10 +44,18 @@ class Protocol(Plugin, ABC):
 
     #: Run the spec's analyses after every stage (their scalars join the stage summary).
     analyses_every_stage: bool = False
+    #: CPU cost of a stage after the first relative to the first (for sweep estimates).
+    stage_cost: float = 1.0
 
     def summarize(self, stage_results: list[dict]) -> dict:
         """Protocol-level figures from the per-stage summaries (default: none)."""
         return {}
+
+    def resolve(self, index: int, stage: Stage, stage_results: list[dict]) -> Stage:
+        """The stage to run at ``index``, given the results of the stages before it (a
+        stress referred to the jammed state, say); default: ``stage`` as scheduled.  Must
+        depend only on ``stage_results``, so that a resumed run repeats it."""
+        return stage
 
     def stage_measures(self, previous, current) -> dict:
         """Scalars comparing a stage's final state with the previous stage's (both

@@ -29,6 +29,9 @@ target by O(strain increment × τ).
 """
 from __future__ import annotations
 
+from dataclasses import replace
+from typing import Literal
+
 import numpy as np
 from pydantic import Field
 
@@ -152,6 +155,11 @@ class ShearParams(Parameters):
                                 "displacement per unit stress step exceeds this many times the "
                                 "median of the steps before it.")
     flow_strain: float = Field(0.3, gt=0, description="Stop ('flowed') beyond this shear strain.")
+    reference: Literal["jammed", "spec"] = Field(
+        "jammed", description="σ⁰, the stress the shear is added to: 'jammed' = the internal stress "
+        "of the jammed state (the paper's 'jammed values'; differs from the spec's stress after a "
+        "fixed-shape jam, equal to it to the tolerance after a variable-cell jam), 'spec' = the "
+        "spec's stress.")
 
 
 class OscillatoryParams(ShearParams):
@@ -166,6 +174,7 @@ class OscillatoryShear(Protocol):
 
     Params = OscillatoryParams
     analyses_every_stage = True
+    stage_cost = 0.2  # a small stress step from an equilibrium
 
     def stages(self, pressure, deviatoric):
         p = self.params
@@ -185,6 +194,9 @@ class OscillatoryShear(Protocol):
     def stage_measures(self, previous, current):
         return rearrangement(previous, current)
 
+    def resolve(self, index, stage, stage_results):
+        return _refer_to_jammed(self, index, stage, stage_results)
+
     def should_stop(self, stage_results):
         return _flowed(self, stage_results)
 
@@ -203,6 +215,7 @@ class ShearRamp(Protocol):
 
     Params = RampParams
     analyses_every_stage = True
+    stage_cost = 0.2  # a small stress step from an equilibrium
 
     def stages(self, pressure, deviatoric):
         p = self.params
@@ -220,8 +233,22 @@ class ShearRamp(Protocol):
     def stage_measures(self, previous, current):
         return rearrangement(previous, current)
 
+    def resolve(self, index, stage, stage_results):
+        return _refer_to_jammed(self, index, stage, stage_results)
+
     def should_stop(self, stage_results):
         return _flowed(self, stage_results)
+
+
+def _refer_to_jammed(proto, index, stage, results):
+    """With ``reference = 'jammed'``, a shear step's deviatoric stress is the jammed state's
+    internal deviatoric stress plus the step's Δτ (the spec's deviatoric is replaced)."""
+    if index == 0 or proto.params.reference != "jammed" or not results or "stress_int" not in results[0]:
+        return stage
+    sigma0 = np.asarray(results[0]["stress_int"], dtype=float)
+    tau0 = sigma0 - np.trace(sigma0) / 3.0 * np.eye(3)
+    dtau = proto._dtau[index]
+    return replace(stage, deviatoric=_shear(tau0, proto.params.component, dtau))
 
 
 def _flowed(proto, results):

@@ -104,8 +104,8 @@ def cmd_sweep(args) -> int:
         workers = args.workers or (None if args.scheduler else _cpu_count())
         c = sweep_run.COST_PER_GRAIN_S
         note = (f"estimate = grains × {c['polyhedron']} s per polyhedral grain, {c['sphere']} s per "
-                "sphere (CPU seconds on one core, measured for N ≤ 100 at p = 1e-3, tolerance 1e-8; "
-                "an order of magnitude: cost grows faster than N)")
+                "sphere × (N/100)^0.3 × stages (a shear step 0.2 of the jam) — CPU seconds on one "
+                "core; an order of magnitude: pressure, tolerance and seed move it by ×2–3")
         if args.json:
             print(json.dumps({"points": [{k: _clean(v) for k, v in r.items()} for r in rows],
                               "to_run": len(todo), "estimated_cpu_s": cpu, "workers": workers,

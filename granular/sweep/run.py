@@ -134,12 +134,22 @@ def run_point(spec_data: dict, path: str) -> dict:
 
 # --------------------------------------------------------------------------- planning
 def estimate_cost(spec) -> float:
-    """Rough CPU seconds of one run: Σ grains × :data:`COST_PER_GRAIN_S` of their family."""
-    total = 0.0
+    """Rough CPU seconds of one run: Σ grains × :data:`COST_PER_GRAIN_S` of their family,
+    × (N/100)^0.3 (iterations grow with N), × the protocol's stages (the first in full, each
+    later one at the protocol's ``stage_cost``: 1 for a pressure ladder, 0.2 for a shear step)."""
+    from .. import registry
+
+    total, n = 0.0, 0
     for g in spec.grains:
         fam = "sphere" if g.shape["kind"] == "sphere" else "polyhedron"
         total += g.count * COST_PER_GRAIN_S[fam]
-    return total
+        n += g.count
+    total *= max(n / 100.0, 1.0) ** 0.3
+    import numpy as np
+
+    proto = registry.create("protocols", spec.protocol)
+    n_stages = len(proto.stages(spec.stress.pressure, np.asarray(spec.stress.deviatoric, dtype=float)))
+    return total * (1.0 + proto.stage_cost * (n_stages - 1))
 
 
 def _param_value(v: Any):
