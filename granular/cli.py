@@ -73,6 +73,8 @@ def cmd_run(args) -> int:
     sim = Simulation(spec)
     result = sim.run(out=out, progress=not args.quiet, resume=bool(args.resume))
     s = result.summary
+    if s.get("warning"):
+        print(f"granular: warning: {s['warning']}", file=sys.stderr)
     if args.json:
         print(json.dumps({k: _clean(v) for k, v in s.items()}, default=_json_default))
     elif not args.quiet:

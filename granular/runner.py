@@ -253,9 +253,14 @@ def _partial_summary(sim, done, totals, t_start) -> dict:
         "converged": bool(done) and all(d.get("converged", False) for d in done),
     }
     for key in ("force_residual", "torque_residual", "stress_residual", "enthalpy", "energy",
-                "n_contacts", "contact_number", "n_rattlers", "mean_contact_depth", "message"):
+                "n_contacts", "contact_number", "n_rattlers", "mean_contact_depth", "message",
+                "cell_width_ratio"):
         if key in last:
             s[key] = last[key]
+    if last.get("cell_width_ratio", np.inf) < 1.0:
+        s["warning"] = (f"the cell's thinnest width is {last['cell_width_ratio']:.2f} × the largest "
+                        "grain's interaction diameter: a grain can touch its own periodic images, so "
+                        "the packing describes a periodic film, not bulk; use more grains")
     for key in ("modulus", "epsilon"):
         if key in sim.spec.potential:
             s[key] = sim.spec.potential[key]
@@ -267,7 +272,8 @@ def _result_from_file(sim, data, state):
     keys = set(SUMMARY_KEYS) | {"force_residual", "torque_residual", "stress_residual", "enthalpy",
                                 "energy", "n_contacts", "contact_number", "n_rattlers",
                                 "mean_contact_depth", "message", "modulus", "epsilon", "stages",
-                                "jamming_density", "jamming_density_error", "fit_slope", "fit_points"}
+                                "jamming_density", "jamming_density_error", "fit_slope", "fit_points",
+                                "cell_width_ratio", "warning"}
     summary = {k: data[k] for k in keys if k in data}
     stages = [data["stages"][str(k)] for k in range(len(data.get("stages", {})))]
     hist = {c: np.asarray(v) for c, v in data.get("history", {}).items()}

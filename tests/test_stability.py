@@ -269,6 +269,13 @@ def test_tiny_sphere_systems(n):
 def test_tiny_tetrahedron_systems(n):
     r, _ = run_case(f"tetrahedra N={n}", spec_of(grains(TET, n), 1e-4))
     assert_converged(r, 1e-4)
+    # a cell thinner than a grain is flagged: the packing is a film touching its own images
+    assert r.summary["cell_width_ratio"] < 1 and "own periodic images" in r.summary["warning"]
+
+
+def test_bulk_packing_has_no_thin_cell_warning():
+    r, _ = run_case("spheres N=64", spec_of(grains({"kind": "sphere", "diameter": 1.0}, 64), 1e-3))
+    assert r.summary["cell_width_ratio"] > 1 and "warning" not in r.summary
 
 
 def fcc_radius(p: float) -> float:
