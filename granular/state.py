@@ -133,7 +133,8 @@ class State:
             Proper rotation ``R``: Cartesian positions become ``R r`` and orientations
             ``R ∘ q``.
         basis : ndarray (3, 3) of int
-            Unimodular ``M``: the cell becomes ``R h M`` and lattice coordinates ``M⁻¹ s``.
+            Unimodular ``M`` (det +1, keeping the handedness): the cell becomes ``R h M`` and
+            lattice coordinates ``M⁻¹ s``.
 
         Returns
         -------
@@ -142,8 +143,10 @@ class State:
         """
         R = np.asarray(rotation, dtype=float)
         M = np.asarray(basis)
-        if M.dtype.kind not in "iu" or round(abs(np.linalg.det(M))) != 1:
-            raise ValueError(f"basis must be an integer unimodular matrix, got {M.tolist()}")
+        if M.dtype.kind not in "iu" or round(np.linalg.det(M)) != 1:
+            raise ValueError(f"basis must be an integer matrix of determinant +1, got {M.tolist()}")
+        if R.shape != (3, 3) or not np.allclose(R @ R.T, np.eye(3), atol=1e-10) or np.linalg.det(R) < 0:
+            raise ValueError(f"rotation must be a proper rotation matrix, got {R.tolist()}")
         q = None if self.orientations is None else self.orientations.copy()
         if q is not None and not np.array_equal(R, np.eye(3)):
             from scipy.spatial.transform import Rotation

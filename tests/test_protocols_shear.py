@@ -74,10 +74,35 @@ def test_detect_yield_on_known_series():
     jump[11] *= 8.0
     assert detect_yield(tau, jump, 5.0) == 11
     assert detect_yield(tau, jump, 10.0) is None
+    # a step the minimizer did not move (round-off measure) passes its stress increment on
+    still = jump.copy()
+    still[3] = 1e-16
+    moved = np.ones(20, dtype=bool)
+    moved[3] = False
+    assert detect_yield(tau, still, 5.0, moved=moved) == 11
+    assert detect_yield(tau[:11], still[:11], 5.0, moved=moved[:11]) is None
     ramp = np.linspace(0.1, 1.0, 10)
     vol = np.array([1, 2, 3, 4, 5, 4.5, 6, 7, 8, 9.0])
     assert contraction_onset(ramp, vol) == 5
     assert contraction_onset(ramp, np.arange(10.0)) is None
+    flat = 1e-6 * np.ones(10)
+    flat[5] -= 1e-15                                       # round-off, not contraction
+    assert contraction_onset(ramp, flat) is None
+
+
+def test_steps_within_the_tolerance_are_not_yield():
+    """Steps of Δτ/p = 1e-4 at a tolerance of 1e-4: every other step converges at once (zero
+    iterations, round-off motion).  Those steps pass their stress on; the ramp is elastic, and
+    neither yield nor contraction may be reported."""
+    spec = RunSpec.from_data({"seed": 3, "grains": [{"shape": {"kind": "sphere", "diameter": 1.0}, "count": 8},
+                                                    {"shape": {"kind": "sphere", "diameter": 1.4}, "count": 8}],
+                              "stress": {"pressure": 1e-3}, "convergence": {"force": 1e-4, "stress": 1e-4},
+                              "protocol": {"kind": "shear-ramp", "max_ratio": 0.004, "steps": 40, "back": False}})
+    r = granular.run(spec)
+    its = [st["iterations"] for st in r.stages[1:]]
+    assert 0 in its and max(its) > 0                         # the case this test is about
+    assert r.summary["yield_step"] == -1, r.summary["nonaffine_rms"][:6]
+    assert r.summary["contraction_step"] == -1
 
 
 def test_shear_ramp_detects_a_plastic_rearrangement():

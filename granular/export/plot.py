@@ -58,24 +58,30 @@ def plot_file(path: str | Path, out: str | Path, kind: str = "history") -> dict:
         raise ValueError(f"plot: unknown figure {kind!r}; choose from {', '.join(KINDS)}")
     data = read_run(path)
     plt = _pyplot()
-    fig = {"history": _history, "rdf": _rdf, "shear": _shear, "ladder": _ladder,
-           "angles": _angles}[kind](plt, data, path)
-    fig.suptitle(_title(data, path), fontsize=10)
-    fig.tight_layout()
-    save_figure(fig, out)
-    plt.close(fig)
+    before = set(plt.get_fignums())
+    try:
+        fig = {"history": _history, "rdf": _rdf, "shear": _shear, "ladder": _ladder,
+               "angles": _angles}[kind](plt, data, path)
+        fig.suptitle(_title(data, path), fontsize=10)
+        fig.tight_layout()
+        out = save_figure(fig, out)
+    finally:  # a figure function that raised may have left its figure open
+        for num in set(plt.get_fignums()) - before:
+            plt.close(num)
     return {"out": str(out), "kind": kind}
 
 
-def save_figure(fig, out: str | Path, **kwargs) -> None:
+def save_figure(fig, out: str | Path, **kwargs) -> Path:
     """``fig.savefig`` written atomically (temporary file + rename); the format follows
-    the suffix of ``out`` (PNG, PDF, SVG, …)."""
+    the suffix of ``out`` (PNG, PDF, SVG, …; none: ``.png`` is added).  Returns the path."""
     from .gsd import _atomic
 
     out = Path(out)
-    fmt = out.suffix.lstrip(".").lower() or "png"
+    if not out.suffix:
+        out = out.with_suffix(".png")  # what savefig itself does with a bare name
     with _atomic(out) as tmp:
-        fig.savefig(tmp, format=fmt, **kwargs)
+        fig.savefig(tmp, format=out.suffix.lstrip(".").lower(), **kwargs)
+    return out
 
 
 def plot_all(path: str | Path, out_dir: str | Path | None = None) -> list[dict]:
@@ -84,6 +90,8 @@ def plot_all(path: str | Path, out_dir: str | Path | None = None) -> list[dict]:
     hydrostatic run, g(r) without an RDF analysis) are skipped, and listed with the reason."""
     path = Path(path)
     out_dir = path.parent if out_dir is None else Path(out_dir)
+    if out_dir.suffix.lower() in (".png", ".pdf", ".svg") and not out_dir.is_dir():
+        raise ValueError(f"plot all: --out {out_dir} names a file; give a folder for the figures")
     out_dir.mkdir(parents=True, exist_ok=True)
     done = []
     for kind in KINDS:
@@ -92,7 +100,7 @@ def plot_all(path: str | Path, out_dir: str | Path | None = None) -> list[dict]:
         target = out_dir / f"{path.stem}-{kind}.png"
         try:
             done.append(plot_file(path, target, kind))
-        except ValueError as exc:  # not applicable to this run
+        except (ValueError, KeyError) as exc:  # no data for this figure in the run
             done.append({"out": None, "kind": kind, "skipped": str(exc)})
     return done
 

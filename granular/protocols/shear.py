@@ -101,7 +101,22 @@ def rearrangement(previous, current) -> dict:
             "rotation_rms": rot}
 
 
-def detect_yield(stress, measure, factor):
+def _merged_steps(stress, moved):
+    """Indices of the steps that moved the packing, with the stress increment each one
+    carries (a step the minimizer did not move, within the tolerance, passes its stress
+    increment on to the next step that does)."""
+    ds = np.diff(np.concatenate([[0.0], np.asarray(stress, dtype=float)]))
+    keep, inc, carried = [], [], 0.0
+    for k in range(len(ds)):
+        carried += ds[k]
+        if moved is None or moved[k]:
+            keep.append(k)
+            inc.append(carried)
+            carried = 0.0
+    return np.array(keep, dtype=int), np.abs(np.array(inc, dtype=float))
+
+
+def detect_yield(stress, measure, factor, moved=None, min_reference=2):
     """First step whose rearrangement per unit stress step exceeds ``factor`` × the median
     of the steps before it (a plastic jump: an elastic step moves the grains in proportion
     to the stress step); ``None`` if none.
@@ -109,41 +124,52 @@ def detect_yield(stress, measure, factor):
     Parameters
     ----------
     stress : array (K,)
-        Δτ after each step (any unit; steps of zero size are skipped).
+        Δτ after each step (any unit).
     measure : array (K,)
         A rearrangement per step (e.g. ``nonaffine_rms``), ≥ 0.
     factor : float
         Threshold ratio, > 1.
+    moved : array of bool (K,), optional
+        Whether the minimizer moved the packing at the step (a step within the tolerance
+        takes zero iterations: its measure is round-off, and its stress increment is
+        carried to the next step that moves).  Default: every step moved.
+    min_reference : int
+        Steps needed before the first test (the reference is their median).
 
     Returns
     -------
     int or None
         0-based index of the step.
     """
-    ds = np.abs(np.diff(np.concatenate([[0.0], stress])))
+    keep, ds = _merged_steps(stress, moved)
+    m = np.asarray(measure, dtype=float)[keep]
     with np.errstate(divide="ignore", invalid="ignore"):
-        rate = np.where(ds > 0, np.asarray(measure, dtype=float) / ds, np.nan)
-    for k in range(1, len(rate)):
+        rate = np.where(ds > 0, m / ds, np.nan)
+    for k in range(len(rate)):
         before = rate[:k][np.isfinite(rate[:k])]
-        if not len(before) or not np.isfinite(rate[k]):
+        if len(before) < min_reference or not np.isfinite(rate[k]):
             continue
         ref = np.median(before)
         if ref > 0 and rate[k] > factor * ref:
-            return k
+            return int(keep[k])
     return None
 
 
-def contraction_onset(stress, volumetric):
+def contraction_onset(stress, volumetric, moved=None, relative=0.01):
     """First step of the first loading branch (``|Δτ|`` growing from zero) at which the
-    volume shrinks after having dilated (the paper's reading of cube yield, Fig. 6);
-    ``None`` if none (0-based step index)."""
-    s = np.abs(np.concatenate([[0.0], stress]))
-    v = np.concatenate([[0.0], volumetric])
+    volume shrinks after having dilated (the paper's reading of cube yield, Fig. 6), by more
+    than ``relative`` × the largest dilation so far (a flat curve's round-off is not a
+    contraction); ``None`` if none (0-based step index).  ``moved`` as in
+    :func:`detect_yield`: steps the minimizer did not move are skipped."""
+    keep, _ = _merged_steps(stress, moved)
+    s = np.abs(np.concatenate([[0.0], np.asarray(stress, dtype=float)[keep]]))
+    v = np.concatenate([[0.0], np.asarray(volumetric, dtype=float)[keep]])
     for k in range(2, len(s)):
         if s[k] <= s[k - 1]:
             break
-        if v[k - 1] > 0 and v[k] < v[k - 1]:
-            return k - 1
+        top = np.max(v[:k])
+        if v[k - 1] > 0 and top > 0 and v[k] < v[k - 1] - relative * top:
+            return int(keep[k - 1])
     return None
 
 
@@ -157,9 +183,11 @@ class ShearParams(Parameters):
     flow_strain: float = Field(0.3, gt=0, description="Stop ('flowed') beyond this shear strain.")
     reference: Literal["jammed", "spec"] = Field(
         "jammed", description="σ⁰, the stress the shear is added to: 'jammed' = the internal stress "
-        "of the jammed state (the paper's 'jammed values'; differs from the spec's stress after a "
-        "fixed-shape jam, equal to it to the tolerance after a variable-cell jam), 'spec' = the "
-        "spec's stress.")
+        "of the jammed state, pressure and deviatoric (the paper's 'jammed values': after a "
+        "fixed-shape jam it keeps the residual shear stress the cell left; after a variable-cell "
+        "jam under a hydrostatic stress it is the spec's stress to the tolerance), 'spec' = the "
+        "spec's stress (a spec deviatoric is in reference-cell form, so the Cauchy stress the jam "
+        "reached differs from it).")
 
 
 class OscillatoryParams(ShearParams):
@@ -241,14 +269,17 @@ class ShearRamp(Protocol):
 
 
 def _refer_to_jammed(proto, index, stage, results):
-    """With ``reference = 'jammed'``, a shear step's deviatoric stress is the jammed state's
-    internal deviatoric stress plus the step's Δτ (the spec's deviatoric is replaced)."""
+    """With ``reference = 'jammed'``, a shear step holds the jammed state's internal stress
+    σ⁰ (its pressure, and its deviatoric plus the step's Δτ) instead of the spec's."""
     if index == 0 or proto.params.reference != "jammed" or not results or "stress_int" not in results[0]:
         return stage
     sigma0 = np.asarray(results[0]["stress_int"], dtype=float)
-    tau0 = sigma0 - np.trace(sigma0) / 3.0 * np.eye(3)
+    p0 = float(np.trace(sigma0)) / 3.0
+    if not p0 > 0:  # no contacts at the jam: nothing to hold
+        return stage
+    tau0 = sigma0 - p0 * np.eye(3)
     dtau = proto._dtau[index]
-    return replace(stage, deviatoric=_shear(tau0, proto.params.component, dtau))
+    return replace(stage, pressure=p0, deviatoric=_shear(tau0, proto.params.component, dtau))
 
 
 def _flowed(proto, results):
@@ -256,7 +287,10 @@ def _flowed(proto, results):
         return None
     last = results[-1]
     if not last.get("converged", False):
-        return f"flowed: step {len(results) - 1} ({last.get('label')}) did not converge ({last.get('message')})"
+        msg = str(last.get("message"))
+        if "wall time limit" in msg:
+            return f"stopped: step {len(results) - 1} ({last.get('label')}) hit the {msg}"
+        return f"flowed: step {len(results) - 1} ({last.get('label')}) did not converge ({msg})"
     eps, _ = strain_path(results, proto.params.component)
     if abs(eps[-1]) > proto.params.flow_strain:
         return f"flowed: shear strain {eps[-1]:.3g} beyond flow_strain {proto.params.flow_strain}"
@@ -270,8 +304,9 @@ def _shear_summary(proto, results):
     eps, vol = strain_path(results, proto.params.component)
     dtau = np.array(proto._dtau[1:len(results)])
     moved = np.array([r.get("nonaffine_rms", np.nan) for r in results[1:]], dtype=float)
-    k = detect_yield(dtau, moved, proto.params.yield_factor)
-    c = contraction_onset(dtau, vol)
+    active = np.array([int(r.get("iterations", 1)) > 0 for r in results[1:]], dtype=bool)
+    k = detect_yield(dtau, moved, proto.params.yield_factor, moved=active)
+    c = contraction_onset(dtau, vol, moved=active)
     with np.errstate(divide="ignore", invalid="ignore"):
         # stresses are compression-positive (like the pressure) while the metric strain is
         # extension-positive, so a stable solid has dΔτ/dε < 0: G is reported positive.
