@@ -164,6 +164,19 @@ def test_nematic_random_cubes_sorting_bias():
     assert np.all(out["lambda_max"] > 0.5) and np.all(out["lambda_max"] < 0.62)
 
 
+def test_nematic_isotropic_reference_falls_with_n_and_matches_a_random_set():
+    from granular.analyses.structure import isotropic_nematic_order
+
+    ref = {n: isotropic_nematic_order(n) for n in (100, 400, 1600)}
+    assert ref[100] > ref[400] > ref[1600] > 0.05              # finite-N bias, shrinking
+    # an independent random set of the same size lands near the reference
+    q = random_quaternions(np.random.default_rng(123), 400)
+    assert abs(nematic_order(_axes(q))["S2"] - ref[400]) < 0.05
+    # ordered cubes stand far above it
+    tilt = Rotation.from_rotvec(0.2 * np.random.default_rng(4).normal(size=(400, 3)))
+    assert nematic_order(_axes(_quat(tilt)))["S2"] > ref[400] + 0.5
+
+
 def test_nematic_invariant_under_global_rotation():
     rng = np.random.default_rng(7)
     # partly ordered: small random tilts about a common frame, plus random cubes

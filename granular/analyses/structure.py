@@ -28,6 +28,7 @@ Functions :func:`radial_distribution`, :func:`translational_order` and
 """
 from __future__ import annotations
 
+import functools
 import itertools
 from typing import Literal
 
@@ -310,9 +311,12 @@ class NematicOrder(Analysis):
     that carry an orientation; on a state with none it returns
     ``{"applicable": False, ...}``.  Returns ``S2``, ``lambda_max`` (3),
     ``S2_directors`` (3), ``directors`` (3, 3), ``iterations``, ``converged``,
-    ``n_grains``.
+    ``n_grains`` and ``S2_isotropic``.
 
-    Random orientations give ``S2 ≈ 0.14`` at N = 1600, not 0 (sorting bias).
+    Random orientations do not give 0 (the best of three directors over a finite set is
+    biased up): ≈ 0.21 at N = 100, 0.16 at 400, 0.12 at 1600.  ``S2_isotropic`` is that
+    reference for the same N (mean over 4 sets of uniformly random orientations, fixed seeds):
+    an S2 near it means no nematic order.
     """
 
     Params = NematicParams
@@ -331,5 +335,26 @@ class NematicOrder(Analysis):
         body = body / np.linalg.norm(body, axis=1, keepdims=True)
         lab = np.einsum("ikl,al->iak", R, body)                          # (N, 3, 3)
         out = nematic_order(lab, self.params.starts, self.params.max_iter)
-        out.update({"applicable": True, "n_grains": int(mask.sum())})
+        out.update({"applicable": True, "n_grains": int(mask.sum()),
+                    "S2_isotropic": isotropic_nematic_order(int(mask.sum()), body, self.params.starts,
+                                                            self.params.max_iter)})
         return out
+
+
+def isotropic_nematic_order(n: int, body=None, starts: int = 8, max_iter: int = 100, sets: int = 4) -> float:
+    """Mean S2 of ``sets`` sets of ``n`` uniformly random orientations (seeds 0 … sets−1):
+    the finite-N value of S2 without nematic order (cached: a protocol asks at every stage)."""
+    body = np.eye(3) if body is None else np.asarray(body, dtype=float)
+    return _isotropic_s2(int(n), tuple(map(float, body.ravel())), int(starts), int(max_iter), int(sets))
+
+
+@functools.lru_cache(maxsize=32)
+def _isotropic_s2(n, body_flat, starts, max_iter, sets) -> float:
+    from ..kernels.rotation import quat_to_matrix_np, random_quaternions
+
+    body = np.array(body_flat).reshape(3, 3)
+    vals = []
+    for seed in range(sets):
+        R = quat_to_matrix_np(random_quaternions(np.random.default_rng(seed), n))
+        vals.append(nematic_order(np.einsum("ikl,al->iak", R, body), starts, max_iter)["S2"])
+    return float(np.mean(vals))
