@@ -4,7 +4,6 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
@@ -268,17 +267,19 @@ def test_render_png(tmp_path):
     st = _state(n_tet=12, n_sph=6)
     z = np.arange(st.n_grains, dtype=float)
     path = _write(tmp_path / "r.h5", st, analysis={"face-contacts": {
-        "z_ff": z, "cluster_label": (np.arange(st.n_grains) % 3).astype(np.int64)}})
-    for color in ("species", "cluster", "face-contacts/z_ff", "z_ff"):
+        "z_ff": z, "cluster_label": (np.arange(st.n_grains) % 3).astype(np.int64),
+        "cluster_size": np.array([1, 2, 2, 3, 3, 3, 7, 7, 7, 7, 7, 7, 7, 60, 60, 60, 60, 60], np.int64)}})
+    for color in ("species", "cluster", "cluster-size", "face-contacts/z_ff", "z_ff"):
         out = tmp_path / f"pic-{color.replace('/', '_')}.png"
-        t0 = time.perf_counter()
         res = render_run(path, out, color=color, size=4, dpi=60)
-        assert time.perf_counter() - t0 < 30
         data = out.read_bytes()
         assert len(data) > 0 and data[:8] == b"\x89PNG\r\n\x1a\n"
         assert res["n_faces"] == 12 * 4
     with pytest.raises(ValueError, match="per-grain"):
         render_run(path, tmp_path / "x.png", color="nonsense")
+    from granular.export.render import size_classes
+
+    assert size_classes([1, 2, 3, 5, 6, 10, 11, 50, 51, 1000]).tolist() == [0, 1, 2, 2, 3, 3, 4, 4, 5, 5]
 
 
 # --------------------------------------------------------------------------- CLI

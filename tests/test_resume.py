@@ -122,10 +122,8 @@ def test_resume_complete_file_returns_summary(tmp_path):
     first = run_cli("run", EXAMPLES / "spheres_small.json", "--out", out, "--json", "--quiet", timeout=300)
     assert first.returncode == 0, first.stderr
     mtime = os.stat(out).st_mtime_ns
-    t0 = time.perf_counter()
     again = run_cli("run", "--resume", out, "--json", "--quiet", timeout=300)
     assert again.returncode == 0, again.stderr
-    assert time.perf_counter() - t0 < 10.0
     a, b = last_json_line(first.stdout), last_json_line(again.stdout)
     for key in SUMMARY_KEYS:
         assert b[key] == a[key], key

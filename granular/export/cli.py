@@ -80,7 +80,8 @@ def register(sub) -> None:
     r.add_argument("run", metavar="RUN.h5")
     r.add_argument("--out", required=True, metavar="PIC.png")
     r.add_argument("--color", default="species",
-                   help="species (default), cluster (face-contact clusters) or a per-grain "
+                   help="species (default), cluster (one colour per face-face cluster), "
+                        "cluster-size (by the size of a grain's face-face cluster) or a per-grain "
                         "dataset, e.g. face-contacts/z_ff")
     r.add_argument("--size", type=float, default=8.0, help="figure size in inches (square)")
     r.add_argument("--dpi", type=int, default=150)

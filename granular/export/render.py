@@ -32,11 +32,14 @@ def grain_values(path, color: str, n: int):
     if color == "species":
         return None, True, "species"
     with open_run(path) as f:
-        if color == "cluster":
-            key = "analysis/face-contacts/cluster_label"
+        if color in ("cluster", "cluster-size"):
+            key = "analysis/face-contacts/" + ("cluster_label" if color == "cluster" else "cluster_size")
             if key not in f:
                 raise ValueError(f"{path}: no {key}; run `granular analyze {path} face-contacts` first")
-            return np.asarray(f[key][()]), True, "face-contact cluster"
+            vals = np.asarray(f[key][()])
+            if color == "cluster":
+                return vals, True, "face-contact cluster"
+            return size_classes(vals), True, "face–face cluster size"
         candidates = [color.lstrip("/"), f"analysis/{color.lstrip('/')}", f"state/{color}"]
         if "analysis" in f:
             candidates += [f"analysis/{g}/{color}" for g in f["analysis"]]
@@ -48,6 +51,25 @@ def grain_values(path, color: str, n: int):
                              f"dataset of length {n} (e.g. face-contacts/z_ff); {what}")
         vals = np.asarray(f[good[0]][()])
         return vals.astype(float), vals.dtype.kind in "biu", good[0]
+
+
+#: Classes of face–face cluster size for ``--color cluster-size`` (lower bounds).
+SIZE_CLASSES = (1, 2, 3, 6, 11, 51)
+
+
+def size_classes(sizes) -> np.ndarray:
+    """Index into :data:`SIZE_CLASSES` of each grain's cluster size (``render_state`` names
+    the classes "1", "2", "3–5", "6–10", "11–50", "≥ 51" in its legend)."""
+    return (np.searchsorted(SIZE_CLASSES, np.asarray(sizes), side="right") - 1).astype(float)
+
+
+def _size_class_names():
+    lo = SIZE_CLASSES
+    names = []
+    for k, a in enumerate(lo):
+        b = lo[k + 1] - 1 if k + 1 < len(lo) else None
+        names.append(f"{a}" if b == a else (f"{a}–{b}" if b is not None else f"≥ {a}"))
+    return names
 
 
 def _faces_of(path, k, shape):
@@ -170,6 +192,8 @@ def render_state(state, out, *, values=None, categorical: bool = True, label: st
         if values is None:
             from .gsd import type_names
             names = type_names(w.shapes)
+        elif label == "face–face cluster size":
+            names = [f"size {s}" for s in _size_class_names()]
         cats_shown = cats[:12]
         handles = [Patch(color=cmap(i % cmap.N), label=(names[int(c)] if names else f"{label} {c:g}"))
                    for i, c in enumerate(cats_shown)]
@@ -188,8 +212,9 @@ def render_state(state, out, *, values=None, categorical: bool = True, label: st
 
 
 def render_run(path, out, *, color: str = "species", size: float = 8.0, dpi: int = 150) -> dict:
-    """Render the final state of a run file; ``color``: ``species``, ``cluster`` or a
-    per-grain dataset (e.g. ``face-contacts/z_ff``).  Returns ``out``, ``n_grains``,
+    """Render the final state of a run file; ``color``: ``species``, ``cluster`` (one colour
+    per face–face cluster), ``cluster-size`` (by the size of the cluster a grain belongs to,
+    the paper's Figs. 2b and 8b) or a per-grain dataset (e.g. ``face-contacts/z_ff``).  Returns ``out``, ``n_grains``,
     ``n_faces``, ``seconds`` (drawing and saving) and ``total_seconds`` (with reading)."""
     try:
         import matplotlib  # noqa: F401
