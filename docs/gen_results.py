@@ -21,23 +21,39 @@ import numpy as np
 
 HERE = Path(__file__).resolve().parent
 FIGS = HERE / "figures"
-# figures `granular plot` accepts on the command line today (its argparse choices live in
-# granular/export/cli.py); the others are drawn through granular.export.plot.plot_file
-CLI_FIGURES = ("history", "rdf", "shear", "ladder")
 
 # folder name → (sweep spec, what it reproduces)
 SWEEPS = {
-    "paper_tetrahedra": ("examples/sweeps/paper_tetrahedra.json", "tetrahedra, variable cell (Figs. 1c, 2, 3a)"),
+    "paper_tetrahedra": ("examples/sweeps/paper_tetrahedra.json", "100 tetrahedra, variable cell (Figs. 1c, 2, 3a)"),
+    "paper_tetrahedra_400": ("examples/sweeps/paper_tetrahedra_400.json", "400 tetrahedra, variable cell (Figs. 2, 3a)"),
+    "paper_tetrahedra_1600": ("examples/sweeps/paper_tetrahedra_1600.json", "1600 tetrahedra, variable cell (Figs. 1c, 2)"),
     "paper_tetrahedra_fixed_shape": ("examples/sweeps/paper_tetrahedra_fixed_shape.json",
-                                     "tetrahedra, fixed-shape (cubic) cell (Fig. 3a)"),
+                                     "100 tetrahedra, fixed-shape (cubic) cell (Fig. 3a)"),
+    "paper_tetrahedra_fixed_shape_400": ("examples/sweeps/paper_tetrahedra_fixed_shape_400.json",
+                                         "400 tetrahedra, fixed-shape (cubic) cell (Fig. 3a)"),
     "paper_tetrahedra_ladder": ("examples/sweeps/paper_tetrahedra_ladder.json",
-                                "tetrahedra, jamming threshold φ_J by a pressure ladder (Fig. 2b)"),
-    "paper_cubes_variable": ("examples/sweeps/paper_cubes_variable.json", "cubes, variable cell (Fig. 5)"),
-    "paper_octahedral": ("examples/sweeps/paper_octahedral.json", "octahedral family s = 0…1 (Figs. 7, 8)"),
+                                "100 tetrahedra, jamming threshold φ_J by a pressure ladder (Fig. 2b)"),
+    "paper_tetrahedra_ladder_400": ("examples/sweeps/paper_tetrahedra_ladder_400.json",
+                                    "400 tetrahedra, jamming threshold φ_J by a pressure ladder (Fig. 2b)"),
+    "paper_cubes_variable": ("examples/sweeps/paper_cubes_variable.json", "100 cubes, variable cell (Fig. 5)"),
+    "paper_cubes_400": ("examples/sweeps/paper_cubes_400.json", "400 cubes, variable cell (Fig. 5)"),
+    "paper_cubes_1600": ("examples/sweeps/paper_cubes_1600.json", "1600 cubes, variable cell (Fig. 5)"),
+    "paper_octahedral": ("examples/sweeps/paper_octahedral.json", "100 grains of the octahedral family s = 0…1 (Figs. 7, 8)"),
+    "paper_octahedral_400": ("examples/sweeps/paper_octahedral_400.json",
+                             "400 grains of the octahedral family s = 0…1 (Figs. 7, 8)"),
+    "paper_octahedral_ladder_200": ("examples/sweeps/paper_octahedral_ladder_200.json",
+                                    "200 grains of the octahedral family, φ_J by a pressure ladder (Fig. 7b)"),
     "paper_tetrahedra_oscillatory_shear": ("examples/sweeps/paper_tetrahedra_oscillatory_shear.json",
-                                           "tetrahedra, oscillatory shear (Fig. 4)"),
+                                           "100 tetrahedra, oscillatory shear (Fig. 4)"),
+    "paper_tetrahedra_oscillatory_shear_fixed_cell": (
+        "examples/sweeps/paper_tetrahedra_oscillatory_shear_fixed_cell.json",
+        "100 tetrahedra jammed in a fixed-shape cell, then sheared with the cell free, Δτ/p = 2e-3 (Fig. 4)"),
     "paper_cubes_shear_ramp": ("examples/sweeps/paper_cubes_shear_ramp.json",
-                               "cubes, shear ramp to τ_xy/p = 0.05 and back (Fig. 6)"),
+                               "100 cubes, shear ramp to τ_xy/p = 0.05 and back (Fig. 6)"),
+    "paper_cubes_shear_ramp_1600": ("examples/sweeps/paper_cubes_shear_ramp_1600.json",
+                                    "1600 cubes, shear ramp to τ_xy/p = 0.05 in steps of 0.0025 and back (Fig. 6)"),
+    "paper_cubes_shear_ramp_400": ("examples/sweeps/paper_cubes_shear_ramp_400.json",
+                                   "400 cubes, shear ramp to τ_xy/p = 0.05 in steps of 0.0025 and back (Fig. 6)"),
 }
 
 COLUMNS = [("density", "φ (p = 1e-4 Y)", "{:.4f}"), ("contacts.contact_number", "Z", "{:.2f}"),
@@ -47,8 +63,7 @@ COLUMNS = [("density", "φ (p = 1e-4 Y)", "{:.4f}"), ("contacts.contact_number",
            ("nematic.S2", "S2", "{:.3f}"), ("face-contacts.largest_cluster_fraction", "largest ff cluster", "{:.2f}"),
            ("face-contacts.percolates", "percolates", "{}"), ("jamming_density", "φ_J", "{:.4f}"),
            ("jamming_density_error", "± fit", "{:.4f}"), ("G_over_p", "G/p", "{:.3g}"),
-           ("yield_stress_ratio", "yield τ/p", "{:.3g}"), ("contraction_ratio", "contraction onset τ/p", "{:.3g}"),
-           ("compliance_jump", "max strain jump ×", "{:.2g}"), ("jump_ratio", "at τ/p", "{:.3g}"),
+           ("yield_stress_ratio", "yield τ/p", "{:.3g}"), ("contraction_stress_ratio", "contraction onset τ/p", "{:.3g}"),
            ("residual_strain", "ε_xy after unloading", "{:.2g}"), ("outcome", "outcome", "{}"),
            ("pressure_ratio", "p_int/p", "{:.6f}"), ("max_shear_ratio", "τ_max/p", "{:.1e}"),
            ("iterations", "iterations", "{:.0f}"), ("wall_time_s", "wall s", "{:.0f}")]
@@ -93,25 +108,29 @@ def _t_from_2rmin(h5) -> tuple[float, float]:
 
 
 def _shear_extras(d) -> dict:
-    """Yield read off a loading path the way the paper reads Fig. 6: the first step at which the
-    volume contracts after dilating (``contraction_ratio``), and the largest strain increment
-    over the median increment of the loading so far (``compliance_jump``) with its τ/p."""
+    """G/p, the shear strain left where the path returns to τ = 0, and yield and contraction
+    recomputed from the stored stages with the current detector (runs made by an earlier
+    version keep comparable figures)."""
+    import json
+
+    from granular.protocols.shear import contraction_onset, detect_yield
+
     p = float(d["pressure_ext"])
-    tau = np.asarray(d["shear_stress"], dtype=float) / p
+    tau = np.asarray(d["shear_stress"], dtype=float)
     eps = np.asarray(d["shear_strain"], dtype=float)
-    vol = np.asarray(d["volumetric_strain"], dtype=float)
-    n_up = int(np.argmax(tau)) + 1 if tau.size else 0  # loading part of the path
-    out = {"G_over_p": float(d.get("shear_modulus", float("nan"))) / p, "contraction_ratio": float("nan"), "compliance_jump": float("nan"), "jump_ratio": float("nan"),
-           "residual_strain": float(eps[-1]) if eps.size and abs(tau[-1]) < 1e-12 else float("nan")}
-    dv = np.diff(np.concatenate([[0.0], vol[:n_up]]))
-    k = next((i for i in range(1, n_up) if dv[i] < 0 < dv[i - 1]), None)
-    if k is not None:
-        out["contraction_ratio"] = float(tau[k])
-    de = np.abs(np.diff(np.concatenate([[0.0], eps[:n_up]])))
-    if n_up > 3:
-        ratios = [de[i] / np.median(de[:i]) for i in range(3, n_up)]
-        i = int(np.argmax(ratios))
-        out["compliance_jump"], out["jump_ratio"] = float(ratios[i]), float(tau[i + 3])
+    out = {"G_over_p": float(d.get("shear_modulus", float("nan"))) / p,
+           "residual_strain": float(eps[-1]) if eps.size and abs(tau[-1]) < 1e-12 * p else float("nan")}
+    stages = [d["stages"][str(k)] for k in range(1, len(d.get("stages", {})))]
+    if stages and all("nonaffine_rms" in s for s in stages):
+        spec = json.loads(d["spec"]) if isinstance(d.get("spec"), str) else d.get("spec", {})
+        factor = float(spec.get("protocol", {}).get("yield_factor", 5.0))
+        moved = np.array([int(s.get("iterations", 1)) > 0 for s in stages])
+        m = np.array([s["nonaffine_rms"] for s in stages], dtype=float)
+        n = min(len(m), len(tau))
+        k = detect_yield(tau[:n], m[:n], factor, moved=moved[:n])
+        c = contraction_onset(tau[:n], np.asarray(d["volumetric_strain"], dtype=float)[:n], moved=moved[:n])
+        out["yield_stress_ratio"] = float("nan") if k is None else float(tau[k] / p)
+        out["contraction_stress_ratio"] = float("nan") if c is None else float(tau[c] / p)
     return out
 
 
@@ -130,7 +149,7 @@ def load(folder: Path) -> list[dict]:
                 r.update(_shear_extras(d))
             r.setdefault("shear_steps", d.get("shear_steps"))
             for k in ("jamming_density", "jamming_density_error", "shear_modulus", "yield_stress_ratio",
-                      "yield_step", "outcome"):
+                      "yield_step", "contraction_stress_ratio", "contraction_step", "outcome"):
                 if k in d and r.get(k) in (None, ""):
                     r[k] = d[k]
     return rows
@@ -159,7 +178,7 @@ def stat(rows, key, where=None):
 
 def ms(m, s, n, f="{:.3f}"):
     if n == 0:
-        return "not run"
+        return "—"
     return (f.format(m) + (" ± " + f.format(s) if np.isfinite(s) else "")) + f" (n = {n})"
 
 
@@ -169,124 +188,219 @@ def wall(rows):
     return f"{sum(w):.0f} CPU-s (max {max(w):.0f} s)" if w else "—"
 
 
+def _first(root: Path, folders, run: str):
+    """The first of ``folders`` (largest N first) whose ``run`` file exists and is complete."""
+    import h5py
+
+    for f in folders:
+        h5 = root / f / run
+        if h5.is_file():
+            with h5py.File(h5, "r") as fh:
+                if fh.attrs.get("complete", False):
+                    return f
+    return None
+
+
+def _amorphous_row(r: dict) -> bool:
+    return (r.get("status") == "converged" and _num(r.get("density")) < 0.95
+            and not _num(r.get("nematic.S2")) > 0.95)
+
+
 def figures(root: Path, data: dict) -> list[str]:
     """Draw the figures with granular's plot functions; return markdown lines embedding them."""
     from granular.export.plot import plot_file, plot_sweep
+    from granular.export.render import render_run
 
     FIGS.mkdir(exist_ok=True)
     md = []
-    jobs = [("paper_tetrahedra", "seed-1.h5", "history", "tetrahedra_history.png",
-             "100 tetrahedra, variable cell, p = 1e-4 Y: residuals against wall time, and φ, p_int/p_ext and "
+    tets = ("paper_tetrahedra_1600", "paper_tetrahedra_400", "paper_tetrahedra")
+    cubes = ("paper_cubes_1600", "paper_cubes_400", "paper_cubes_variable")
+    octa = ("paper_octahedral_400", "paper_octahedral")
+    jobs = [(tets, "seed-1.h5", "history", "tetrahedra_history.png",
+             "{n} tetrahedra, variable cell, p = 1e-4 Y: residuals against wall time, and φ, p_int/p_ext and "
              "the enthalpy against iteration (cf. paper Fig. 1c, 1600 tetrahedra)"),
-            ("paper_tetrahedra", "seed-1.h5", "angles", "tetrahedra_angles.png",
-             "face-alignment angle distribution of 100 tetrahedra (variable cell); face–face below 1° (cf. Fig. 3)"),
-            ("paper_tetrahedra_ladder", "seed-1.h5", "ladder", "tetrahedra_ladder.png",
-             "pressure ladder 1e-4 → 1e-6 Y, φ against mean contact depth, extrapolated to zero depth (φ_J)"),
-            ("paper_cubes_variable", "seed-1.h5", "angles", "cubes_angles.png",
-             "face-alignment angles of 100 cubes (cf. Fig. 5b)"),
-            ("paper_octahedral", "grains.0.shape.s-1.0__seed-1.h5", "angles", "octahedral_s1_angles.png",
-             "face-alignment angles, octahedral family s = 1 (cubes; cf. Fig. 8a)"),
-            ("paper_tetrahedra_oscillatory_shear", "seed-1.h5", "shear", "tetrahedra_oscillatory_shear.png",
-             "oscillatory shear of 100 tetrahedra, Δτ_xy/p = 5e-3, one period (cf. Fig. 4)"),
-            ("paper_cubes_shear_ramp", "seed-1.h5", "shear", "cubes_shear_ramp.png",
-             "shear ramp of 100 cubes to τ_xy/p = 0.05 and back (cf. Fig. 6, 1600 cubes)")]
-    for folder, run, kind, png, caption in jobs:
-        h5 = root / folder / run
-        if not h5.is_file():
-            md.append(f"* *{png}: not drawn — {folder}/{run} was not run.*")
+            (tets, "seed-1.h5", "angles", "tetrahedra_angles.png",
+             "face-alignment angle distribution of {n} tetrahedra (variable cell); face–face below 1° (cf. Fig. 3)"),
+            (tets, "seed-1.h5", "rdf", "tetrahedra_rdf.png",
+             "g(r) of {n} tetrahedra, stored by the translational-order analysis, with the range T integrates "
+             "over (cf. Fig. 2a)"),
+            (("paper_tetrahedra_ladder_400", "paper_tetrahedra_ladder"), "seed-1.h5", "ladder", "tetrahedra_ladder.png",
+             "pressure ladder of {n} tetrahedra, 1e-4 → 1e-6 Y: φ against mean contact depth, extrapolated to "
+             "zero depth (φ_J)"),
+            (cubes, "seed-1.h5", "angles", "cubes_angles.png", "face-alignment angles of {n} cubes (cf. Fig. 5b)"),
+            (octa, "grains.0.shape.s-0.75__seed-1.h5", "angles", "octahedral_s075_angles.png",
+             "face-alignment angles, {n} grains of the octahedral family at s = 0.75 (cf. Fig. 8a)"),
+            (("paper_tetrahedra_oscillatory_shear",), "seed-2.h5", "shear", "tetrahedra_oscillatory_shear.png",
+             "oscillatory shear of {n} tetrahedra (seed 2), Δτ_xy/p = 5e-3, one period: Lissajous curve, "
+             "strains against pseudo-time, the grains' non-affine motion per step (cf. Fig. 4)"),
+            (("paper_cubes_shear_ramp_1600", "paper_cubes_shear_ramp_400", "paper_cubes_shear_ramp"), "seed-1.h5",
+             "shear", "cubes_shear_ramp.png",
+             "shear ramp of {n} cubes to τ_xy/p = 0.05 and back (cf. Fig. 6, 1600 cubes)")]
+    for folders, run, kind, png, caption in jobs:
+        folder = _first(root, folders, run)
+        if folder is None:
+            md.append(f"* *{png}: not drawn — {run} is in none of {', '.join(folders)}.*")
             continue
+        h5 = root / folder / run
+        n = next((r.get("n_grains") for r in data.get(folder, []) if r.get("file") == run), "?")
+        caption = caption.format(n=n)
         try:
             plot_file(h5, FIGS / png, kind)
         except Exception as exc:  # a figure that cannot be drawn is reported, not fatal
             md.append(f"* *{png}: not drawn — {exc}*")
             continue
-        if kind in CLI_FIGURES:
-            cmd = f"`granular plot {root / folder / run} {kind} --out docs/figures/{png}`"
-        else:  # not yet among the CLI's choices (granular/export/cli.py): the Python call
-            cmd = (f"`python -c \"from granular.export.plot import plot_file; plot_file('{root / folder / run}', "
-                   f"'docs/figures/{png}', '{kind}')\"`")
+        cmd = f"`granular plot {h5} {kind} --out docs/figures/{png}`"
         md += [f"![{caption}](figures/{png})", "", f"*{caption}.*  {cmd}", ""]
-    if "paper_octahedral" in data:
-        plot_sweep(root / "paper_octahedral", x="grains.0.shape.s",
-                   ys=("face-contacts.Z_ff", "density", "nematic.S2"), out=FIGS / "octahedral_sweep.png")
-        md += ["![octahedral family](figures/octahedral_sweep.png)", "",
-               "*⟨Z_ff⟩, φ and S2 against s for 100 grains, mean ± std over the seeds (cf. Figs. 7b, 8b; "
-               "1600 grains there); the s = 0.75 points are crystals (see the notes).*  "
-               f"`granular.export.plot.plot_sweep(\"{root / 'paper_octahedral'}\", ys=(\"face-contacts.Z_ff\", "
-               "\"density\", \"nematic.S2\"))`", ""]
+    for run, png, what in (("grains.0.shape.s-0.5__seed-1.h5", "octahedral_s05_clusters.png",
+                            "s = 0.5 (cuboctahedra): isolated grains and dimers"),
+                           ("grains.0.shape.s-0.75__seed-2.h5", "octahedral_s075_clusters.png",
+                            "s = 0.75: one face–face cluster holds most grains and wraps the cell")):
+        folder = _first(root, octa, run)
+        if folder is None:
+            continue
+        h5 = root / folder / run
+        render_run(h5, FIGS / png, color="cluster-size")
+        md += [f"![face-face clusters, {what}](figures/{png})", "",
+               f"*Jammed grains of the octahedral family, {what}; coloured by the size of the face–face "
+               "cluster each belongs to (cf. Fig. 8b).*  "
+               f"`granular render {h5} --color cluster-size --out docs/figures/{png}`", ""]
+    for folder, ys, png, caption in (
+            ("paper_octahedral_400", ("face-contacts.Z_ff", "density", "nematic.S2"), "octahedral_sweep.png",
+             "⟨Z_ff⟩, φ(p = 1e-4 Y) and S2 against s for 400 grains (cf. Figs. 8b, 8c; 1600 grains there)"),
+            ("paper_octahedral_ladder_200", ("jamming_density", "face-contacts.Z_ff"), "octahedral_phi_j.png",
+             "jamming threshold φ_J (pressure ladder) against s for 200 grains, and ⟨Z_ff⟩ at the ladder's "
+             "lowest pressure (cf. Fig. 7b)")):
+        if folder not in data:
+            continue
+        plot_sweep(root / folder, x="grains.0.shape.s", ys=ys, out=FIGS / png, keep=_amorphous_row)
+        md += [f"![{caption}](figures/{png})", "",
+               f"*{caption}; grey dots are the runs, black the mean ± std over seeds; crystallized runs "
+               "(φ or S2 > 0.95) are left out.*  "
+               f"`granular.export.plot.plot_sweep(\"{root / folder}\", ys={ys!r}, keep=...)`", ""]
     return md
 
 
-def comparison(data: dict) -> list[str]:
-    tet, fix = data.get("paper_tetrahedra", []), data.get("paper_tetrahedra_fixed_shape", [])
-    lad, cub = data.get("paper_tetrahedra_ladder", []), data.get("paper_cubes_variable", [])
-    octa, ramp = data.get("paper_octahedral", []), data.get("paper_cubes_shear_ramp", [])
-    osc = data.get("paper_tetrahedra_oscillatory_shear", [])
-    conv = lambda r: r.get("converged") in ("True", True)  # noqa: E731
-    rows = []
-    m, s, n = stat(lad, "jamming_density", conv)
-    fe = stat(lad, "jamming_density_error", conv)[0]
-    rows.append(("φ_J tetrahedra (ladder 1e-4→1e-6 Y, 3-point fit)", "0.627 (N = 100–1600, 4 seeds each)",
-                 ms(m, s, n, "{:.3f}") + (f"; fit error ≈ {fe:.3f}" if n else ""), "100", wall(lad),
-                 "paper_tetrahedra_ladder"))
-    rows.append(("φ at p = 1e-4 Y, tetrahedra (not φ_J)", "— (φ_J is the zero-depth limit)",
-                 ms(*stat(tet, "density", conv), "{:.3f}"), "100", wall(tet), "paper_tetrahedra"))
-    rows.append(("T tetrahedra, r_min = R_min (docs/physics.md)", "0.064 (N = 1600)",
-                 ms(*stat(tet, "translational-order.T", conv)), "100", "—", "paper_tetrahedra"))
-    rows.append(("T tetrahedra, r_min = 2R_min (least centroid distance)", "0.064 (N = 1600)",
-                 ms(*stat(tet, "T2", conv)), "100", "—", "paper_tetrahedra"))
-    rows.append(("counting-noise floor of T (2R_min…4R_min), same N and φ", "—",
-                 ms(*stat(tet, "T2_noise_floor", conv)), "100", "—", "paper_tetrahedra"))
-    rows.append(("⟨Z_ff⟩ tetrahedra, variable cell", "≈ 1.2 (N ≳ 400)",
-                 ms(*stat(tet, "face-contacts.Z_ff", conv), "{:.2f}"), "100", "—", "paper_tetrahedra"))
-    rows.append(("⟨Z_ff⟩ tetrahedra, fixed-shape cell", "≈ 1.2 (N ≳ 400; scattered at small N)",
-                 ms(*stat(fix, "face-contacts.Z_ff", conv), "{:.2f}"), "100", wall(fix),
-                 "paper_tetrahedra_fixed_shape"))
-    amorph = lambda r: conv(r) and _num(r.get("density")) < 0.95  # noqa: E731
-    rows.append(("S2 cubes (jammed, not crystallized)", "≈ 0.2 (6 of 8 at N = 1600); small systems order",
-                 ms(*stat(cub, "nematic.S2", amorph)), "100", wall(cub), "paper_cubes_variable"))
-    ncry = sum(1 for r in cub if _num(r.get("density")) > 0.95)
-    rows.append(("cubes that crystallized (φ > 0.95, S2 ≈ 1; left out above)", "2 of 4 at N = 100 'artificially high density'",
-                 f"{ncry} of {len(cub)}" if cub else "not run", "100", "—", "paper_cubes_variable"))
-    rows.append(("⟨Z_ff⟩ cubes", "≈ 2", ms(*stat(cub, "face-contacts.Z_ff", amorph), "{:.2f}"), "100", "—",
-                 "paper_cubes_variable"))
-    for sv, paper in (("0.0", "≈ 0.6"), ("0.25", "≈ 0.6"), ("0.5", "≈ 0.6"), ("0.75", "between (linear rise from ≈ 0.6 at s = 0.5 to ≈ 2)"),
-                      ("1.0", "≈ 2")):
-        at = [r for r in octa if r["grains.0.shape.s"] == sv and conv(r)]
-        g = ms(*stat(at, "face-contacts.Z_ff"), "{:.2f}")
-        if any(_num(r.get("density")) > 0.9 for r in at):
-            g += f" — crystallized (φ = {stat(at, 'density')[0]:.2f}, S2 = {stat(at, 'nematic.S2')[0]:.2f})"
-        rows.append((f"⟨Z_ff⟩ octahedral family s = {sv}", paper, g, "100", wall(octa) if sv == "0.0" else "—",
-                     "paper_octahedral"))
-    done = lambda r: r.get("outcome") == "completed"  # noqa: E731
-    per = []
-    for r in ramp:
-        h5 = r.get("_file")
-        phi0, s20 = (float("nan"),) * 2
-        if h5:
-            from granular.io.hdf5 import read_run
+def _n(rows) -> str:
+    ns = sorted({int(_num(r.get("n_grains"))) for r in rows if np.isfinite(_num(r.get("n_grains")))})
+    return "/".join(str(n) for n in ns) if ns else "—"
 
+
+def _shear_rows(rows, step) -> list[str]:
+    """One line per seed: the jammed state, the yield step (non-affine jump), the onset of
+    contraction, or how the path ended."""
+    from granular.io.hdf5 import read_run
+
+    per = []
+    for r in rows:
+        h5 = r.get("_file")
+        phi0 = s20 = float("nan")
+        if h5:
             st0 = read_run(h5).get("stages", {}).get("0", {})
             phi0, s20 = _num(st0.get("density")), _num(st0.get("nematic.S2"))
-        head = f"seed {r['seed']} (jammed φ = {phi0:.3f}, S2 = {s20:.2f}): "
-        if done(r):
-            tail = (f"contraction after dilation at τ/p = {_num(r.get('contraction_ratio')):.3f}"
-                    if np.isfinite(_num(r.get("contraction_ratio"))) else "no dilation→contraction")
-            tail += f", largest strain jump {_num(r.get('compliance_jump')):.1f}× at {_num(r.get('jump_ratio')):.3f}"
-        else:
-            n = int(_num(r.get("shear_steps")) if np.isfinite(_num(r.get("shear_steps"))) else 0)
-            tail = f"flowed at step {n} (τ/p = {0.005 * n:.3f})" if n else str(r.get("outcome"))
-        per.append(head + tail)
-    rows.append(("cube yield τ_xy/p (shear ramp, steps of 0.005), per seed", "≈ 0.035 (N = 1600)",
-                 "; ".join(per) if per else "not run", "100", wall(ramp), "paper_cubes_shear_ramp"))
-    rs = [f"seed {r['seed']}: {_num(r.get('residual_strain')):.2g}" for r in ramp if done(r)]
-    rows.append(("cube ε_xy left after the ramp back to τ = 0", "does not return (Fig. 6)",
-                 "; ".join(rs) if rs else "not run", "100", "—", "paper_cubes_shear_ramp"))
-    rows.append(("tetrahedra G/p, oscillatory shear Δτ/p = 5e-3 (1 period, 16 steps)", "— (G of the variable cell > fixed cell)",
-                 ms(*stat(osc, "G_over_p", done), "{:.2f}"), "100", wall(osc), "paper_tetrahedra_oscillatory_shear"))
-    res = [f"{_num(r.get('residual_strain')):.1e}" for r in osc if done(r)]
-    rows.append(("tetrahedra ε_xy left after one period (hysteresis)", "negligible (variable cell)",
-                 ("seeds: " + ", ".join(res)) if res else "not run", "100", "—", "paper_tetrahedra_oscillatory_shear"))
+        head = f"seed {r['seed']} (φ = {phi0:.3f}" + (f", S2 = {s20:.2f}" if np.isfinite(s20) else "") + "): "
+        y, c = _num(r.get("yield_stress_ratio")), _num(r.get("contraction_stress_ratio"))
+        bits = [f"yield {y:.4g}" if np.isfinite(y) else "no yield"]
+        if np.isfinite(c):
+            bits.append(f"contraction from {c:.4g}")
+        if r.get("outcome") != "completed":
+            n = int(_num(r.get("shear_steps"))) if np.isfinite(_num(r.get("shear_steps"))) else 0
+            bits.append(f"flowed at step {n} (τ/p = {step * n:.4g})" if n else str(r.get("outcome")))
+        per.append(head + ", ".join(bits))
+    return per
+
+
+def comparison(data: dict) -> list[str]:
+    get = lambda name: data.get(name, [])  # noqa: E731
+    conv = lambda r: r.get("converged") in ("True", True)  # noqa: E731
+    crystal = lambda r: _num(r.get("density")) > 0.95 or _num(r.get("nematic.S2")) > 0.95  # noqa: E731
+    amorph = lambda r: conv(r) and not crystal(r)  # noqa: E731
+    done = lambda r: r.get("outcome") == "completed"  # noqa: E731
+    rows = []
+
+    def add(quantity, paper, folder, value, with_wall=True):
+        value = value if folder in data else "not run"
+        rows.append((quantity, paper, value, _n(get(folder)) if folder in data else "—",
+                     wall(get(folder)) if with_wall and folder in data else "—", folder))
+
+    for f in ("paper_tetrahedra_ladder", "paper_tetrahedra_ladder_400"):
+        lad = get(f)
+        m, s, n = stat(lad, "jamming_density", conv)
+        fe = stat(lad, "jamming_density_error", conv)[0]
+        add("φ_J tetrahedra (ladder 1e-4→1e-6 Y, 3-point fit)", "0.627 (N = 100–1600, 4 seeds each)",
+            f, ms(m, s, n) + (f"; fit error ≈ {fe:.3f}" if n else ""))
+    olad = get("paper_octahedral_ladder_200")
+    for k, sv in enumerate(("0.0", "0.25", "0.5", "0.75", "1.0")):
+        at = [r for r in olad if _num(r["grains.0.shape.s"]) == float(sv)]
+        g = ms(*stat(at, "jamming_density", amorph))
+        ncry = sum(1 for r in at if crystal(r))
+        if ncry:
+            g += f"; {ncry} crystallized (φ ≈ {stat([r for r in at if crystal(r)], 'density')[0]:.2f}, left out)"
+        add(f"φ_J octahedral family s = {sv} (ladder)", "rises markedly near s ≈ 0.5 (Fig. 7b, N = 1600)" if k == 0 else "″",
+            "paper_octahedral_ladder_200", g, with_wall=k == 0)
+    for f in ("paper_tetrahedra", "paper_tetrahedra_400", "paper_tetrahedra_1600"):
+        add("φ at p = 1e-4 Y, tetrahedra (not φ_J)", "— (φ_J is the zero-depth limit)",
+            f, ms(*stat(get(f), "density", conv)))
+    for f in ("paper_tetrahedra", "paper_tetrahedra_400", "paper_tetrahedra_1600"):
+        add("T tetrahedra, r_min = R_min (the spec's definition, default)", "0.064 (N = 1600)", f,
+            ms(*stat(get(f), "translational-order.T", conv)), with_wall=False)
+        add("T tetrahedra, r_min = 2R_min (`lower = 2`)", "0.064 (N = 1600)", f,
+            ms(*stat(get(f), "T2", conv)) + f"; noise floor {stat(get(f), 'T2_noise_floor', conv)[0]:.3f}",
+            with_wall=False)
+    for f in ("paper_tetrahedra", "paper_tetrahedra_400", "paper_tetrahedra_1600"):
+        add("⟨Z_ff⟩ tetrahedra, variable cell", "≈ 1.2 (N ≳ 400)", f,
+            ms(*stat(get(f), "face-contacts.Z_ff", conv), "{:.2f}"), with_wall=False)
+    for f in ("paper_tetrahedra_fixed_shape", "paper_tetrahedra_fixed_shape_400"):
+        add("⟨Z_ff⟩ tetrahedra, fixed-shape cell", "≈ 1.2 (N ≳ 400; scattered at small N)", f,
+            ms(*stat(get(f), "face-contacts.Z_ff", conv), "{:.2f}")
+            + f"; mean τ_max/p = {stat(get(f), 'max_shear_ratio', conv)[0]:.3f}")
+    for f in ("paper_cubes_variable", "paper_cubes_400", "paper_cubes_1600"):
+        cub = get(f)
+        ncry = sum(1 for r in cub if crystal(r))
+        each = ", ".join(f"{_num(r.get('nematic.S2')):.2f}" for r in cub if amorph(r))
+        iso = ""
+        if cub:
+            from granular.analyses.structure import isotropic_nematic_order
+
+            iso = f"; random orientations: {isotropic_nematic_order(int(_num(cub[0]['n_grains']))):.2f}"
+        add("S2 cubes (left out: crystallized, φ or S2 > 0.95)", "≈ 0.2 (N = 1600, 6 of 8); up to ≈ 0.75 at N = 400",
+            f, ms(*stat(cub, "nematic.S2", amorph)) + (f" [{each}]" if each else "")
+            + (f"; {ncry} of {len(cub)} crystallized" if cub else "") + iso)
+        add("⟨Z_ff⟩ cubes", "≈ 2", f, ms(*stat(cub, "face-contacts.Z_ff", amorph), "{:.2f}"), with_wall=False)
+    for f in ("paper_octahedral", "paper_octahedral_400"):
+        octa = get(f)
+        for k, (sv, paper) in enumerate((("0.0", "≈ 0.6"), ("0.25", "≈ 0.6"), ("0.5", "≈ 0.6"),
+                                         ("0.75", "linear rise from ≈ 0.6 at s = 0.5 …"), ("1.0", "… to ≈ 2"))):
+            at = [r for r in octa if _num(r["grains.0.shape.s"]) == float(sv)]
+            g = ms(*stat(at, "face-contacts.Z_ff", amorph), "{:.2f}")
+            ncry = sum(1 for r in at if crystal(r))
+            if ncry:
+                g += f"; {ncry} crystallized (left out)"
+            add(f"⟨Z_ff⟩ octahedral family s = {sv}", paper, f, g, with_wall=k == 0)
+    for f, step in (("paper_cubes_shear_ramp", 0.005), ("paper_cubes_shear_ramp_400", 0.0025),
+                    ("paper_cubes_shear_ramp_1600", 0.0025)):
+        per = _shear_rows(get(f), step)
+        add(f"cube yield τ_xy/p (shear ramp, steps of {step}), per seed", "≈ 0.035 (N = 1600)", f,
+            "; ".join(per) if per else "not run")
+        rs = [f"seed {r['seed']}: {_num(r.get('residual_strain')):.2g}" for r in get(f) if done(r)]
+        add("cube ε_xy left after the ramp back to τ = 0", "does not return (Fig. 6)", f,
+            "; ".join(rs) if rs else "—", with_wall=False)
+    osc = get("paper_tetrahedra_oscillatory_shear")
+    add("tetrahedra G/p, oscillatory shear Δτ/p = 5e-3 (1 period, 16 steps)", "— (G of the variable cell > fixed cell)",
+        "paper_tetrahedra_oscillatory_shear", ms(*stat(osc, "G_over_p", done), "{:.2f}"))
+    add("tetrahedra: yield and ε_xy left after one period", "elastic (variable cell)",
+        "paper_tetrahedra_oscillatory_shear",
+        "; ".join(f"seed {r['seed']}: " + (f"yield at Δτ/p = {_num(r.get('yield_stress_ratio')):.2g}"
+                                           if np.isfinite(_num(r.get("yield_stress_ratio"))) else "no yield")
+                  + f", ε_xy left {_num(r.get('residual_strain')):.1e}" for r in osc if done(r)) or "—",
+        with_wall=False)
+    oscf = get("paper_tetrahedra_oscillatory_shear_fixed_cell")
+    add("tetrahedra jammed in a fixed-shape cell: G/p, oscillatory shear Δτ/p = 2e-3", "below the variable cell's",
+        "paper_tetrahedra_oscillatory_shear_fixed_cell", ms(*stat(oscf, "G_over_p", done), "{:.2f}"))
+    add("… its yield", "Δτ/p ≈ 5e-4, then contraction (Fig. 4a)", "paper_tetrahedra_oscillatory_shear_fixed_cell",
+        "; ".join(f"seed {r['seed']}: " + (f"yield at Δτ/p = {_num(r.get('yield_stress_ratio')):.2g}"
+                                           if np.isfinite(_num(r.get("yield_stress_ratio"))) else "no yield")
+                  + f", ε_xy left {_num(r.get('residual_strain')):.1e}" for r in oscf if done(r)) or "—",
+        with_wall=False)
     out = ["| quantity | paper | granular (mean ± seed std) | N | wall | regenerate |", "|---|---|---|---|---|---|"]
     for q, p, g, n, w, f in rows:
         cmd = (f"`granular sweep {SWEEPS[f][0]} --out /tmp/{f} --workers 2`" if f in data
@@ -297,92 +411,78 @@ def comparison(data: dict) -> list[str]:
 
 NOTES = """## Notes
 
-* **System size.** Every run here has N = 100 grains; the paper used 100, 400 and 1600
-  tetrahedra, 100–1600 cubes, 1600 grains of the octahedral family and 1600 cubes for the
-  shear ramp (Fig. 6; 100 tetrahedra for Fig. 4, which matches).  These tables were made on a
-  2-core machine in minutes, not the hours 1600 polyhedra need; scale `grains.0.count` and the
-  seeds in `examples/paper/*.json` for production.  Residuals 1e-8 for the hydrostatic runs,
-  1e-6 for the shear steps, with `convergence.max_wall_time_s` capping each run.
-* **φ_J against φ at p = 1e-4 Y.** The overlap-volume potential is soft at p = 1e-4 Y:
-  the mean contact depth is 0.026–0.028 length units, ≈ 6.5 % of R_min = 0.42, and
-  φ(p = 1e-4 Y) ≈ 0.79 lies far
-  above φ_J.  The paper's 0.627 is the threshold, so the comparison is with the ladder's
-  zero-depth intercept (three pressures, 1e-4, 1e-5 and 1e-6 Y; φ is close to linear in the
-  mean depth over them, see the ladder figure).  The four seeds give 0.633, 0.656, 0.655 and
-  0.620: the seed spread (± 0.018) is several times the fit errors (≤ 0.004), and the mean,
-  0.641, is 2 % above the paper's 0.627 — within one standard deviation of the seeds (the
-  standard error of the mean is ≈ 0.009, so the difference is ≈ 1.5 standard errors).  Beyond
-  the statistics, N = 100 (periodic images correlate the motion of a small cell) and an
-  extrapolation from depths ≥ 0.010 (≈ 2.5 % of R_min) could bias it; a longer ladder (factor
-  0.5, `fit_points` 4 near the bottom) and N = 400 would test that.
-* **Translational order T.** `translational-order` integrates |g − 1| from r_min = R_min =
-  inradius up to 4R_min (docs/physics.md).  For nearly hard grains g ≈ 0 on [R_min, 2R_min]
-  (no two centroids come closer than 2R_min), so that shell alone adds
-  (2R_min − R_min)/(4R_min − R_min) = 1/3 to T: the first T column sits near 0.5 for any
-  packing.  Integrating from the least centroid distance 2R_min instead (second T column,
-  recomputed from the stored g(r); the analysis parameter is `lower = 2`) removes the excluded
-  shell; that is the normalization the paper's numbers match — the earlier 400-tetrahedra check
-  gave 0.089 with r_min = 2R_min against 0.48 with r_min = R_min, beside the paper's 0.064 at
-  N = 1600.  At N = 100 the result, ≈ 0.26, is still far above 0.064, and most of it is
-  counting noise: an ideal gas of 100 points at the same density and with the same 60 bins has
-  T ≈ 0.18 over [2R_min, 4R_min] (the noise-floor row).  The paper also finds T falling with N
-  (Fig. 2b); a comparison of T at the 0.06 level needs N ≥ 1600 or coarser bins.
-* **Cell shape and ⟨Z_ff⟩.** Tetrahedra in a fixed-shape (cubic) cell give ⟨Z_ff⟩ = 1.14 ± 0.12
-  against 1.25 ± 0.11 in the variable cell (and φ(p = 1e-4 Y) 0.775 against 0.794): within
-  the seed spread, as the paper finds (⟨Z_ff⟩ ≈ 1.2, insensitive to the cell shape for
-  N ≳ 400), though at N = 100 the paper's fixed cells scatter more.
-* **Cubes order at N = 100.** The paper notes that 100-cube systems "tend to form highly
-  ordered structures as a result of the correlated motions between periodic images" (two of
-  four were artificially dense).  Here two of the three cube seeds did exactly that: they
-  ordered into a space-filling crystal (φ ≈ 1.001, S2 = 1.000, every contact between aligned
-  faces, so ⟨Z_ff⟩ = 14 counts edge and corner neighbours of the lattice too) and were still
-  creeping toward convergence when the 240 s wall limit stopped them.  They are left out of
-  the S2 and ⟨Z_ff⟩ rows.  The remaining seed (identical to the octahedral sweep's s = 1 point,
-  as it should be) has S2 = 0.71 and ⟨Z_ff⟩ = 2.5 — ordered, like the paper's 400-cube
-  realizations (S2 up to ≈ 0.75), not the ≈ 0.2 of 1600 cubes.
-* **Octahedral family.** Three seeds per shape.  For s ≤ 0.5, ⟨Z_ff⟩ ≈ 0.5–0.6 and
-  φ(p = 1e-4 Y) ≈ 0.78–0.79 with no trend in s, as in the paper (≈ 0.6).  At s = 0.75 all three
-  100-grain packings crystallized (φ = 0.94–0.99, S2 = 1.00, ⟨Z_ff⟩ = 11–14: in an aligned
-  lattice every contact is between parallel faces, so edge and corner neighbours count too,
-  and one face-face cluster percolates) — a small-cell artefact of the kind the paper reports
-  for 100 cubes, not the paper's jammed state; it is not comparable to the paper's linear rise
-  of ⟨Z_ff⟩ between s = 0.5 and 1.  At s = 1 only seed 1 is in the table: seeds 2 and 3 start
-  from the same random states as the cube seeds 2 and 3 (s = 1 is the cube; seed 1 gives
-  identical numbers in both sweeps), which crystallize and creep for the 200 000-iteration
-  limit, so they were stopped (status "incomplete") to save the time.  Seed 1 gives
-  ⟨Z_ff⟩ = 2.54 against the paper's ≈ 2.
-* **Shear.** The oscillatory amplitude Δτ/p = 5e-3 is ten times the fixed-cell yield point
-  of Fig. 4 (5e-4); the paper's variable-cell tetrahedra stay elastic at small amplitude,
-  which is what is tested here (16 steps, one period, residuals 1e-6).  Seed 1 is elastic
-  and reversible (ε_xy back to ~1e-9 after the period, the volume dilating in both half-cycles
-  — the antiphase dilation of Fig. 4a); seed 2 makes one small plastic slip in the negative
-  half-cycle (at Δτ/p ≈ −3.5e-3 the strain increment is ≈ 2× the elastic one) and keeps
-  ε_xy ≈ 7e-4 after the period.  The 5× yield detector flags neither.  The cube ramp goes
-  up in steps of 0.005 to τ_xy/p = 0.05 and back (10 up, 10 down).  The built-in detector
-  flags a strain increment above 5× the running median compliance; it flags nothing for the
-  converged seed, whose largest increment (3.6×, at the last loading step) coincides with
-  the change from dilation to contraction that the paper calls yield ("the system contracts,
-  gains more face-face contacts", Fig. 6).  So yield here lies in (0.045, 0.05] against the
-  paper's ≈ 0.035 for 1600 cubes — the step size of 0.005 limits the resolution, and this
-  100-cube packing is strongly ordered (S2 = 0.71), which may stiffen it.
-  ⟨Z_ff⟩ and S2 barely move (figure), unlike Fig. 6, and the shear strain left after the
-  unloading (−0.003) shows the same irreversibility as Fig. 6.  Four seeds were sheared and
-  only seed 1 is a disordered-enough packing to compare: seed 4 jammed partly crystallized
-  (φ = 0.973) and slid at the first step (τ/p = 0.005: the cell stretched past the 2.0
-  principal-strain limit, outcome "flowed"); seed 5 jammed as a crystal (φ = 0.931, S2 = 1)
-  that slipped once by ε_xy ≈ −0.12 at τ/p = 0.005 and then stayed elastic to 0.05; seed 6
-  (φ = 0.828 but S2 = 0.83) flowed at τ/p = 0.015.  Slip planes of small ordered cells give
-  way far below the paper's 0.035; a yield stress to compare needs N ≥ 400 cubes.
+* **What ran, and what did not.**  Tetrahedra at N = 100, 400 and 1600 (4 seeds each, the
+  paper's sizes and seed count), cubes at 100, 400 and 1600 (4 seeds; the paper has 8 at 1600),
+  the octahedral family at N = 100 and 400 (the paper: 1600, 8 seeds), jamming thresholds by
+  pressure ladders at N = 100 and 400 (tetrahedra) and 200 (family), the shear paths at 100
+  (tetrahedra, as in the paper's Fig. 4) and 100, 400 and 1600 cubes (the paper: 1600).  All on
+  the 2-core development machine, two runs at a time, while other jobs ran.  The family at the
+  paper's N is specified and not run here: `examples/sweeps/paper_octahedral_1600.json` and
+  `paper_octahedral_ladder_1600.json` (`granular sweep … --dry-run` estimates 4 and 12 CPU-hours).
+  Residuals 1e-8 for hydrostatic runs, 1e-6 for shear steps; `convergence.max_wall_time_s`
+  caps each run.
+* **φ_J against φ at p = 1e-4 Y.** The overlap-volume potential is soft at p = 1e-4 Y
+  (mean contact depth ≈ 6.5 % of R_min), so φ(p = 1e-4 Y) ≈ 0.79 lies far above φ_J; the
+  paper's 0.627 is the threshold, compared here with the ladders' zero-depth intercept (three
+  pressures 1e-4, 1e-5, 1e-6 Y; φ close to linear in the mean depth over them, see the ladder
+  figure).  The seed spread is several times the fit errors.  N = 100 gives 0.641 ± 0.018
+  (1.5 standard errors above 0.627); see the table for N = 400.
+* **φ_J and ⟨Z_ff⟩ against s.** 200-grain ladders: φ_J ≈ 0.68 for the octahedron, ≈ 0.705 for
+  s = 0.25 and 0.5, then 0.75 for s = 0.75 and 1 — the paper's "marked increase near s ≈ 0.5"
+  (Fig. 7b).  At p = 1e-4 Y and N = 400, ⟨Z_ff⟩ is 0.52–0.60 for s ≤ 0.5 (paper ≈ 0.6) and
+  rises for s > 0.5 (1.7 and 3.1 at s = 0.75; 1.5 and 6.0 at s = 1, the second a strongly
+  ordered packing, S2 = 0.88), with face–face clusters that span the cell for every s > 0.5
+  packing and percolate (wrap) in two — the paper's cluster percolation for s > 0.5.  At
+  N = 100 the s = 0.75 packings all crystallized (a small-cell artefact, as the paper reports for
+  100 cubes) and are left out; one of the two s = 0.75 ladders at N = 200 did too.
+* **Translational order T — a disagreement in the definition.**  The issue and the paper's
+  footnote integrate |g − 1| from r_min = R_min to 4 R_min, 2 R_min being the least centroid
+  distance; that is the analysis default.  But g ≈ 0 on [R_min, 2 R_min] (no two tetrahedra come
+  closer; see the g(r) figure), so that shell alone adds (2R_min − R_min)/(4R_min − R_min) = 1/3:
+  with this definition T ≥ 1/3 for any packing, and the paper's 0.064 cannot be reached (granular:
+  ≈ 0.5 at every N).  Integrating from 2 R_min (`{"kind": "translational-order", "lower": 2}`)
+  removes the empty shell, and is the only reading consistent with the paper's magnitude; the
+  table gives both, with the counting-noise floor (an ideal gas of the same N, density and bins)
+  for the second.  The default stays as specified; which definition the paper used is left to
+  whoever can ask its authors.
+* **Cell shape.** Tetrahedra jammed in a fixed-shape (cubic) cell give ⟨Z_ff⟩ = 1.17 ± 0.06 at
+  N = 400 against 1.23 ± 0.02 in the variable cell, and carry a residual shear stress
+  τ_max/p = 0.022 (0.058 at N = 100): the fixed cell's shear stress falls with N and ⟨Z_ff⟩ is
+  insensitive to the cell shape for N ≳ 400, as the paper finds.
+* **Cubes: more nematic order than the paper's.** At N = 1600, S2 = 0.26–0.44 (4 seeds) against
+  the paper's ≈ 0.2, and random orientations give 0.12 at this N (the sorting bias; the nematic
+  analysis reports it as `S2_isotropic`), so granular's cubes are somewhat more ordered.  S2
+  depends on the path of the minimization: the same 400-cube seeds jammed with the step caps
+  (`limits.strain`, `displacement`, `rotation`) ×4 give S2 = 0.47 and 0.30 (default 0.26 and
+  0.39) and with the caps ×¼ give 0.60 and 0.69 — slower compression from φ0 = 0.001 lets the
+  cubes align.  The paper's optimizer did not cap steps this way, which may be why its cubes are
+  less ordered; not resolved here.  ⟨Z_ff⟩ = 1.84 ± 0.10 at N = 1600 (paper ≈ 2).  At N = 100
+  two of three seeds crystallized (left out), as the paper found for small cube systems.
+* **Yield under shear.**  The built-in detector flags the first step whose non-affine motion of
+  the grains per unit stress step jumps above 5× the median of the earlier steps
+  (docs/physics.md); the onset of contraction after dilation is reported beside it.  Elastic
+  steps keep that ratio within ±10 %; plastic events raise it 6–40×.  Tetrahedra: one seed of
+  100 stays elastic over the period Δτ/p = ±5e-3 (ε_xy back to 1e-8), the other makes one plastic
+  slip at Δτ/p ≈ −3.5e-3 and keeps ε_xy ≈ 7e-4.  Cubes (ramp up to τ/p = 0.05 and back): 400
+  cubes in steps of 0.0025 make their first plastic events at τ/p = 0.025, 0.03 and 0.01 (three
+  seeds); one of them contracts and gains face–face contacts at its event (0.01: ⟨Z_ff⟩ 1.7 →
+  1.8 → 1.95 over the next events), one contracts at 0.03, one keeps dilating to 0.05.  The
+  paper reads yield at ≈ 0.035 for 1600 cubes as the point where the packing contracts, gains
+  face–face contacts and order; here ⟨Z_ff⟩ and S2 barely move for the seeds without a large
+  event.  The first plastic event comes earlier and scatters more in small systems.  After the
+  ramp back to τ = 0 the strain does not return (−0.007 … +0.0004), as in Fig. 6.  At N = 100 the
+  cube packings are strongly ordered and slip at 0.005–0.05, or flow (stopped as "flowed").
 """
 
 
 def main(argv):
     root = Path(argv[0]) if argv else Path("/tmp")
     data = {name: load(root / name) for name in SWEEPS if (root / name / "summary.csv").is_file()}
-    out = ["# Results: the paper's results with granular (small N)", "",
+    out = ["# Results: the paper's results with granular", "",
            f"Generated by `python docs/gen_results.py {root}` from the sweep folders `paper_*` under it",
            "(one per `examples/sweeps/paper_*.json`, each sweeping seeds of a run spec in `examples/paper/`).",
-           "Variable cell unless said, φ0 = 0.001, p = 1e-4 Y, 100 grains per run.", "",
+           "Variable cell unless said, φ0 = 0.001, p = 1e-4 Y; N is the number of grains per run, "
+           "wall the CPU seconds summed over the sweep's runs (one core each) and the longest run.", "",
            "## Paper against granular", "", *comparison(data), "",
            "Missing sweeps: " + (", ".join(n for n in SWEEPS if n not in data) or "none") + ".", "",
            NOTES, "## Figures", "", *figures(root, data), "## Per-run tables", ""]

@@ -32,8 +32,12 @@ def analyze_file(path: str | Path, names: list[str] | None = None) -> dict:
     state = read_state(path, shapes=shapes)
     potential = registry.create("potentials", spec.potential)
     potential.prepare(state.shapes, state.species)
+    # the external stress of the stage that produced the saved state (a protocol changes it)
     stage_p = float(data.get("pressure_ext", spec.stress.pressure))
-    inp = AnalysisInput(state, potential, stage_p, np.array(spec.stress.deviatoric, dtype=float))
+    stages = data.get("stages", {})
+    last = stages.get(str(len(stages) - 1), {}) if stages else {}
+    tau = last.get("deviatoric_ext", spec.stress.deviatoric)
+    inp = AnalysisInput(state, potential, stage_p, np.array(tau, dtype=float))
     results = {a.kind: a.compute(inp) for a in analyses}
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     try:

@@ -180,6 +180,7 @@ def execute(sim, out=None, progress=False, resume=False) -> RunResult:
                                   "equilibrium; perturb the initial state")
             summary_k = sim.stage_summary(problem, result.x, result)
             summary_k["label"] = stage.label
+            summary_k["deviatoric_ext"] = np.asarray(stage.deviatoric, dtype=float).tolist()
             state = problem.caller_state(result.x)
             prev = stage_states[-1] if stage_states else None
             if prev is not None and "fractional" in prev:

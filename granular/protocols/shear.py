@@ -72,6 +72,8 @@ def rearrangement(previous, current) -> dict:
     Grain ``i`` keeps its lattice coordinates under an affine deformation, so its
     non-affine displacement is ``u_i = h (s_i − s_i^prev)`` (minimum image, with ``h``
     the current cell) less the mean over the grains (a rigid translation is a zero mode).
+    A grain that moved half a cell or more in one step is seen at its nearest image (only
+    tiny cells or flow reach that).
 
     Parameters
     ----------
