@@ -452,11 +452,13 @@ NOTES = """## Notes
 * **Cubes: more nematic order than the paper's.** At N = 1600, S2 = 0.26–0.44 (4 seeds) against
   the paper's ≈ 0.2, and random orientations give 0.12 at this N (the sorting bias; the nematic
   analysis reports it as `S2_isotropic`), so granular's cubes are somewhat more ordered.  S2
-  depends on the path of the minimization: the same 400-cube seeds jammed with the step caps
-  (`limits.strain`, `displacement`, `rotation`) ×4 give S2 = 0.47 and 0.30 (default 0.26 and
-  0.39) and with the caps ×¼ give 0.60 and 0.69 — slower compression from φ0 = 0.001 lets the
-  cubes align.  The paper's optimizer did not cap steps this way, which may be why its cubes are
-  less ordered; not resolved here.  ⟨Z_ff⟩ = 1.84 ± 0.10 at N = 1600 (paper ≈ 2).  At N = 100
+  depends on the path of the minimization, not only on the seed: three 400-cube seeds give
+  S2 = 0.26, 0.39, 0.44 with the default step caps (`limits.strain`, `displacement`,
+  `rotation`), 0.47, 0.30, 0.86 with the caps ×4 and 0.60, 0.69, 0.37 with the caps ×¼ — no
+  trend, a path-to-path spread of ±0.2 at this N (`python benchmarks/cube_order_vs_step_caps.py`,
+  ≈ 10 CPU-minutes).  So a different
+  optimizer path (the paper's L-BFGS had no such caps) can plausibly account for the paper's
+  lower S2; it is not resolved here.  ⟨Z_ff⟩ = 1.84 ± 0.10 at N = 1600 (paper ≈ 2).  At N = 100
   two of three seeds crystallized (left out), as the paper found for small cube systems.
 * **Yield under shear.**  The built-in detector flags the first step whose non-affine motion of
   the grains per unit stress step jumps above 5× the median of the earlier steps
