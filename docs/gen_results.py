@@ -107,6 +107,52 @@ def _t_from_2rmin(h5) -> tuple[float, float]:
     return T, translational_order(r, 1.0 + np.minimum(floor, 1.0), 2.0 * rm, hi)
 
 
+T_WINDOWS = ((1, 4), (2, 4), (2, 8))   # integration windows of T, in R_min
+T_BINS = (15, 3.75)                     # bins per R_min (the analysis default: 60 on [0, 4 R_min])
+
+
+def t_windows(folder: Path) -> list[str]:
+    """T of every complete run in ``folder`` recomputed from its state for the windows of
+    :data:`T_WINDOWS` and the bin widths of :data:`T_BINS`, with the ideal-gas noise floor;
+    markdown table rows (mean ± std over the runs)."""
+    import h5py
+
+    import granular
+    from granular.analyses.structure import r_min_of, radial_distribution, translational_order
+    from granular.io.hdf5 import read_state
+
+    vals = {}
+    for h5 in sorted(folder.glob("*.h5")):
+        with h5py.File(h5, "r") as f:
+            if not f.attrs.get("complete", False):
+                continue
+        st = read_state(h5, shapes=[granular.shapes.create("tetrahedron")])
+        rm = r_min_of(st)
+        n, vol = st.n_grains, abs(np.linalg.det(st.cell))
+        for per in T_BINS:
+            hi = max(w[1] for w in T_WINDOWS) * rm
+            bins = int(round(per * hi / rm))
+            rdf = radial_distribution(st.fractional, st.cell, hi, bins)
+            edges = np.linspace(0.0, hi, bins + 1)
+            ideal = 0.5 * n * (n - 1) * 4.0 * np.pi / 3.0 * np.diff(edges ** 3) / vol
+            floor = 1.0 + np.minimum(np.sqrt(2.0 / np.pi) / np.sqrt(ideal), 1.0)
+            for lo, up in T_WINDOWS:
+                vals.setdefault((lo, up, per), []).append(translational_order(rdf["r"], rdf["g"], lo * rm, up * rm))
+                vals.setdefault((lo, up, per, "floor"), []).append(translational_order(rdf["r"], floor, lo * rm, up * rm))
+    if not vals:
+        return []
+    f = lambda v: f"{np.mean(v):.3f} ± {np.std(v, ddof=1):.3f}" if len(v) > 1 else f"{v[0]:.3f}"  # noqa: E731
+    rows = ["| window | " + " | ".join(f"T, bin R_min/{per:g}" for per in T_BINS)
+            + " | " + " | ".join(f"noise floor, bin R_min/{per:g}" for per in T_BINS) + " |",
+            "|---|" + "---|" * (2 * len(T_BINS))]
+    for lo, up in T_WINDOWS:
+        rows.append(f"| [{lo}, {up}] R_min | " + " | ".join(f(vals[lo, up, per]) for per in T_BINS) + " | "
+                    + " | ".join(f(vals[lo, up, per, "floor"]) for per in T_BINS) + " |")
+    rows.append("")
+    rows.append(f"*{len(vals[T_WINDOWS[0] + (T_BINS[0],)])} runs of {folder.name}; the paper: 0.064 at N = 1600.*")
+    return rows
+
+
 def _shear_extras(d) -> dict:
     """G/p, the shear strain left where the path returns to τ = 0, and yield and contraction
     recomputed from the stored stages with the current detector (runs made by an earlier
@@ -435,16 +481,20 @@ NOTES = """## Notes
   packing and percolate (wrap) in two — the paper's cluster percolation for s > 0.5.  At
   N = 100 the s = 0.75 packings all crystallized (a small-cell artefact, as the paper reports for
   100 cubes) and are left out; one of the two s = 0.75 ladders at N = 200 did too.
-* **Translational order T — a disagreement in the definition.**  The issue and the paper's
-  footnote integrate |g − 1| from r_min = R_min to 4 R_min, 2 R_min being the least centroid
-  distance; that is the analysis default.  But g ≈ 0 on [R_min, 2 R_min] (no two tetrahedra come
-  closer; see the g(r) figure), so that shell alone adds (2R_min − R_min)/(4R_min − R_min) = 1/3:
-  with this definition T ≥ 1/3 for any packing, and the paper's 0.064 cannot be reached (granular:
-  ≈ 0.5 at every N).  Integrating from 2 R_min (`{"kind": "translational-order", "lower": 2}`)
-  removes the empty shell, and is the only reading consistent with the paper's magnitude; the
-  table gives both, with the counting-noise floor (an ideal gas of the same N, density and bins)
-  for the second.  The default stays as specified; which definition the paper used is left to
-  whoever can ask its authors.
+* **Translational order T — not reproducible from the paper's definition.**  The issue and the
+  paper's footnote integrate |g − 1| from r_min = R_min to 4 R_min, 2 R_min being the least
+  centroid distance; that is the analysis default.  But g ≈ 0 on [R_min, 2 R_min] (no two
+  tetrahedra come closer; see the g(r) figure), so that shell alone adds
+  (2R_min − R_min)/(4R_min − R_min) = 1/3: with this definition T ≥ 1/3 for any packing, and
+  granular gets ≈ 0.48 at every N against the paper's 0.064.  Integrating from 2 R_min
+  (`{"kind": "translational-order", "lower": 2}`) removes the empty shell but still gives ≈ 0.20
+  at N = 1600 — three times the paper's value, four times the counting-noise floor — because
+  the sharp face-to-face peak at 2 R_min (g ≈ 3.7) dominates so short a window; wider bins
+  lower it to ≈ 0.11.  Only a window twice as long, [2, 8] R_min, comes to the paper's magnitude
+  (0.05–0.085, by bin width; table below).  So T depends strongly on choices the paper does not
+  state (bins, and a window other than the one written), and its 0.064 is not reproduced; the
+  default stays as specified, `lower`, `upper` and `bins` are parameters, and the ordering
+  between packings (T falls with N, as in the paper's Fig. 2b) holds for each choice.
 * **Cell shape.** Tetrahedra jammed in a fixed-shape (cubic) cell give ⟨Z_ff⟩ = 1.17 ± 0.06 at
   N = 400 against 1.23 ± 0.02 in the variable cell, and carry a residual shear stress
   τ_max/p = 0.022 (0.058 at N = 100): the fixed cell's shear stress falls with N and ⟨Z_ff⟩ is
@@ -487,7 +537,9 @@ def main(argv):
            "wall the CPU seconds summed over the sweep's runs (one core each) and the longest run.", "",
            "## Paper against granular", "", *comparison(data), "",
            "Missing sweeps: " + (", ".join(n for n in SWEEPS if n not in data) or "none") + ".", "",
-           NOTES, "## Figures", "", *figures(root, data), "## Per-run tables", ""]
+           NOTES, "### T of 1600 tetrahedra by integration window and bin width", "",
+           *t_windows(root / "paper_tetrahedra_1600"), "",
+           "## Figures", "", *figures(root, data), "## Per-run tables", ""]
     for name, rows in data.items():
         out += [f"### `{name}` — {SWEEPS[name][1]}", "", f"`granular sweep {SWEEPS[name][0]} --out {root / name} "
                 "--workers 2`", "", table(rows), ""]
