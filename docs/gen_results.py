@@ -165,6 +165,7 @@ def _shear_extras(d) -> dict:
     tau = np.asarray(d["shear_stress"], dtype=float)
     eps = np.asarray(d["shear_strain"], dtype=float)
     out = {"G_over_p": float(d.get("shear_modulus", float("nan"))) / p,
+           "G_after_yield_over_p": float(d.get("shear_modulus_after_yield", float("nan"))) / p,
            "residual_strain": float(eps[-1]) if eps.size and abs(tau[-1]) < 1e-12 * p else float("nan")}
     stages = [d["stages"][str(k)] for k in range(1, len(d.get("stages", {})))]
     if stages and all("nonaffine_rms" in s for s in stages):
@@ -176,6 +177,12 @@ def _shear_extras(d) -> dict:
         k = detect_yield(tau[:n], m[:n], factor, moved=moved[:n])
         c = contraction_onset(tau[:n], np.asarray(d["volumetric_strain"], dtype=float)[:n], moved=moved[:n])
         out["yield_stress_ratio"] = float("nan") if k is None else float(tau[k] / p)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            G = -np.diff(np.concatenate([[0.0], tau[:n]])) / np.diff(np.concatenate([[0.0], eps[:n]]))
+        pre, post = (G, G[:0]) if k is None else (G[:k], G[k + 1:])
+        pre, post = pre[np.isfinite(pre)], post[np.isfinite(post)]
+        out["G_over_p"] = float(np.median(pre)) / p if len(pre) else float("nan")
+        out["G_after_yield_over_p"] = float(np.median(post)) / p if len(post) else float("nan")
         out["contraction_stress_ratio"] = float("nan") if c is None else float(tau[c] / p)
     return out
 
@@ -441,7 +448,11 @@ def comparison(data: dict) -> list[str]:
         with_wall=False)
     oscf = get("paper_tetrahedra_oscillatory_shear_fixed_cell")
     add("tetrahedra jammed in a fixed-shape cell: G/p, oscillatory shear Δτ/p = 2e-3", "below the variable cell's",
-        "paper_tetrahedra_oscillatory_shear_fixed_cell", ms(*stat(oscf, "G_over_p", done), "{:.2f}"))
+        "paper_tetrahedra_oscillatory_shear_fixed_cell",
+        "; ".join(f"seed {r['seed']}: " + (f"{_num(r.get('G_over_p')):.2f}" if np.isfinite(_num(r.get("G_over_p")))
+                                           else "—")
+                  + (f" before yield, {_num(r.get('G_after_yield_over_p')):.2f} after"
+                     if np.isfinite(_num(r.get("G_after_yield_over_p"))) else "") for r in oscf if done(r)) or "—")
     add("… its yield", "Δτ/p ≈ 5e-4, then contraction (Fig. 4a)", "paper_tetrahedra_oscillatory_shear_fixed_cell",
         "; ".join(f"seed {r['seed']}: " + (f"yield at Δτ/p = {_num(r.get('yield_stress_ratio')):.2g}"
                                            if np.isfinite(_num(r.get("yield_stress_ratio"))) else "no yield")

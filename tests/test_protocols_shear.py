@@ -81,6 +81,11 @@ def test_detect_yield_on_known_series():
     moved[3] = False
     assert detect_yield(tau, still, 5.0, moved=moved) == 11
     assert detect_yield(tau[:11], still[:11], 5.0, moved=moved[:11]) is None
+    # a plastic first step is judged against the rest of the path
+    first = elastic.copy()
+    first[0] *= 30.0
+    assert detect_yield(tau, first, 5.0) == 0
+    assert detect_yield(tau[:2], first[:2], 5.0) is None      # too few steps for a verdict
     ramp = np.linspace(0.1, 1.0, 10)
     vol = np.array([1, 2, 3, 4, 5, 4.5, 6, 7, 8, 9.0])
     assert contraction_onset(ramp, vol) == 5

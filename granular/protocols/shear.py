@@ -18,7 +18,7 @@ each step the non-affine displacement of the grains since the previous step is
 measured (:func:`rearrangement`); an elastic step moves them in proportion to the
 stress step, a plastic event by a sizeable fraction of a grain, so the first step
 whose displacement per unit stress step exceeds ``yield_factor`` × the median of the
-earlier steps is the yield point (:func:`detect_yield`).  The onset of contraction
+steps of the path is the yield point (:func:`detect_yield`).  The onset of contraction
 after dilation, the paper's reading of cube yield (Fig. 6), is reported beside it.
 All stage states share the frame and lattice basis of the jammed state, so strains
 and displacements compare like with like.
@@ -118,10 +118,12 @@ def _merged_steps(stress, moved):
     return np.array(keep, dtype=int), np.abs(np.array(inc, dtype=float))
 
 
-def detect_yield(stress, measure, factor, moved=None, min_reference=2):
+def detect_yield(stress, measure, factor, moved=None, min_steps=3):
     """First step whose rearrangement per unit stress step exceeds ``factor`` × the median
-    of the steps before it (a plastic jump: an elastic step moves the grains in proportion
-    to the stress step); ``None`` if none.
+    over the whole path (a plastic jump: an elastic step moves the grains in proportion to
+    the stress step, and elastic steps are the majority of a path that did not flow, so the
+    median is the elastic response — also for a plastic first step, which a running median
+    could not judge); ``None`` if none.
 
     Parameters
     ----------
@@ -135,8 +137,8 @@ def detect_yield(stress, measure, factor, moved=None, min_reference=2):
         Whether the minimizer moved the packing at the step (a step within the tolerance
         takes zero iterations: its measure is round-off, and its stress increment is
         carried to the next step that moves).  Default: every step moved.
-    min_reference : int
-        Steps needed before the first test (the reference is their median).
+    min_steps : int
+        Fewer steps that moved than this: no verdict (``None``).
 
     Returns
     -------
@@ -147,14 +149,14 @@ def detect_yield(stress, measure, factor, moved=None, min_reference=2):
     m = np.asarray(measure, dtype=float)[keep]
     with np.errstate(divide="ignore", invalid="ignore"):
         rate = np.where(ds > 0, m / ds, np.nan)
-    for k in range(len(rate)):
-        before = rate[:k][np.isfinite(rate[:k])]
-        if len(before) < min_reference or not np.isfinite(rate[k]):
-            continue
-        ref = np.median(before)
-        if ref > 0 and rate[k] > factor * ref:
-            return int(keep[k])
-    return None
+    ok = np.isfinite(rate)
+    if ok.sum() < min_steps:
+        return None
+    ref = np.median(rate[ok])
+    if not ref > 0:
+        return None
+    hits = np.flatnonzero(ok & (rate > factor * ref))
+    return int(keep[hits[0]]) if len(hits) else None
 
 
 def contraction_onset(stress, volumetric, moved=None, relative=0.01):
@@ -181,7 +183,7 @@ class ShearParams(Parameters):
                              description="Cell strategy during the shear steps.")
     yield_factor: float = Field(5.0, gt=1, description="Yield: the first step whose non-affine "
                                 "displacement per unit stress step exceeds this many times the "
-                                "median of the steps before it.")
+                                "median over the path's steps.")
     flow_strain: float = Field(0.3, gt=0, description="Stop ('flowed') beyond this shear strain.")
     reference: Literal["jammed", "spec"] = Field(
         "jammed", description="σ⁰, the stress the shear is added to: 'jammed' = the internal stress "
@@ -315,9 +317,12 @@ def _shear_summary(proto, results):
         G = -np.diff(np.concatenate([[0.0], dtau])) / np.diff(np.concatenate([[0.0], eps]))
     pre = G[: k if k is not None else len(G)]
     pre = pre[np.isfinite(pre)]
+    post = G[k + 1:] if k is not None else G[:0]   # regime II of the paper's Fig. 4
+    post = post[np.isfinite(post)]
     return {"shear_steps": int(len(eps)), "shear_stress": dtau.tolist(), "shear_strain": eps.tolist(),
             "volumetric_strain": vol.tolist(), "nonaffine_rms": moved.tolist(),
             "shear_modulus": float(np.median(pre)) if len(pre) else float("nan"),
+            "shear_modulus_after_yield": float(np.median(post)) if len(post) else float("nan"),
             "yield_step": -1 if k is None else int(k + 1),
             "yield_stress_ratio": float("nan") if k is None else float(dtau[k] / pressure),
             "contraction_step": -1 if c is None else int(c + 1),
