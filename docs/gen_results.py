@@ -159,7 +159,7 @@ def _shear_extras(d) -> dict:
     version keep comparable figures)."""
     import json
 
-    from granular.protocols.shear import contraction_onset, detect_yield
+    from granular.protocols.shear import contraction_onset, detect_yield, largest_rearrangement
 
     p = float(d["pressure_ext"])
     tau = np.asarray(d["shear_stress"], dtype=float)
@@ -177,6 +177,9 @@ def _shear_extras(d) -> dict:
         k = detect_yield(tau[:n], m[:n], factor, moved=moved[:n])
         c = contraction_onset(tau[:n], np.asarray(d["volumetric_strain"], dtype=float)[:n], moved=moved[:n])
         out["yield_stress_ratio"] = float("nan") if k is None else float(tau[k] / p)
+        big, ratio = largest_rearrangement(tau[:n], m[:n], moved=moved[:n])
+        out["largest_ratio"] = float("nan") if big is None else float(tau[big] / p)
+        out["largest_size"] = ratio
         with np.errstate(divide="ignore", invalid="ignore"):
             G = -np.diff(np.concatenate([[0.0], tau[:n]])) / np.diff(np.concatenate([[0.0], eps[:n]]))
         pre, post = (G, G[:0]) if k is None else (G[:k], G[k + 1:])
@@ -352,7 +355,12 @@ def _shear_rows(rows, step) -> list[str]:
             phi0, s20 = _num(st0.get("density")), _num(st0.get("nematic.S2"))
         head = f"seed {r['seed']} (φ = {phi0:.3f}" + (f", S2 = {s20:.2f}" if np.isfinite(s20) else "") + "): "
         y, c = _num(r.get("yield_stress_ratio")), _num(r.get("contraction_stress_ratio"))
-        bits = [f"yield {y:.4g}" if np.isfinite(y) else "no yield"]
+        bits = [f"first plastic event {y:.4g}" if np.isfinite(y) else "no plastic event"]
+        big, size = _num(r.get("largest_ratio")), _num(r.get("largest_size"))
+        if np.isfinite(y) and np.isfinite(big) and big != y:
+            bits.append(f"largest {big:.4g} ({size:.0f}× the median step)")
+        elif np.isfinite(y) and np.isfinite(size):
+            bits[-1] += f" ({size:.0f}×, the largest)"
         if np.isfinite(c):
             bits.append(f"contraction from {c:.4g}")
         if r.get("outcome") != "completed":
@@ -522,19 +530,26 @@ NOTES = """## Notes
   lower S2; it is not resolved here.  ⟨Z_ff⟩ = 1.84 ± 0.10 at N = 1600 (paper ≈ 2).  At N = 100
   two of three seeds crystallized (left out), as the paper found for small cube systems.
 * **Yield under shear.**  The built-in detector flags the first step whose non-affine motion of
-  the grains per unit stress step jumps above 5× the median of the earlier steps
-  (docs/physics.md); the onset of contraction after dilation is reported beside it.  Elastic
-  steps keep that ratio within ±10 %; plastic events raise it 6–40×.  Tetrahedra: one seed of
-  100 stays elastic over the period Δτ/p = ±5e-3 (ε_xy back to 1e-8), the other makes one plastic
-  slip at Δτ/p ≈ −3.5e-3 and keeps ε_xy ≈ 7e-4.  Cubes (ramp up to τ/p = 0.05 and back): 400
-  cubes in steps of 0.0025 make their first plastic events at τ/p = 0.025, 0.03 and 0.01 (three
-  seeds); one of them contracts and gains face–face contacts at its event (0.01: ⟨Z_ff⟩ 1.7 →
-  1.8 → 1.95 over the next events), one contracts at 0.03, one keeps dilating to 0.05.  The
-  paper reads yield at ≈ 0.035 for 1600 cubes as the point where the packing contracts, gains
-  face–face contacts and order; here ⟨Z_ff⟩ and S2 barely move for the seeds without a large
-  event.  The first plastic event comes earlier and scatters more in small systems.  After the
-  ramp back to τ = 0 the strain does not return (−0.007 … +0.0004), as in Fig. 6.  At N = 100 the
-  cube packings are strongly ordered and slip at 0.005–0.05, or flow (stopped as "flowed").
+  the grains per unit stress step exceeds 5× its median over the path (docs/physics.md); the
+  onset of contraction after dilation is reported beside it.  Elastic steps keep that ratio
+  within ±10 %; plastic events raise it 6–300×.
+  *Tetrahedra, Fig. 4.*  Jammed in the variable cell, one seed of 100 stays elastic over the
+  period Δτ/p = ±5e-3 (ε_xy back to 1e-8), the other makes one plastic slip at Δτ/p ≈ −3.5e-3
+  and keeps ε_xy ≈ 7e-4; G/p ≈ 2.3.  Jammed in the fixed-shape cell (τ_max/p = 0.04–0.07 left
+  by the cubic cell) and sheared from that jammed stress with the cell free, one seed yields at
+  the first step, Δτ/p = 7.7e-4 (the paper: ≈ 5e-4 — the first step of 16 per period is the
+  resolution), reorganizing by ε_xy ≈ −0.03, and is stiffer afterwards (G/p = 2.2, the paper's
+  regime II); the other stays elastic to 2e-3 with G/p = 1.5, below the variable cell's — the
+  paper's finding that fixed-cell packings are weaker and more compliant.
+  *Cubes, Fig. 6* (ramp up to τ/p = 0.05 and back): 400 cubes in steps of 0.0025 make their
+  first plastic events at τ/p = 0.025, 0.03 and 0.01 (three seeds); one of them contracts and
+  gains face–face contacts at its event (0.01: ⟨Z_ff⟩ 1.7 → 1.8, then 1.95 over the next events),
+  one contracts at 0.03, one keeps dilating to 0.05.  The paper reads yield at ≈ 0.035 for 1600
+  cubes as the point where the packing contracts and gains face–face contacts and order; here
+  ⟨Z_ff⟩ and S2 barely move for the seeds without a large event, and the first plastic event
+  comes earlier and scatters more in these smaller systems.  After the ramp back to τ = 0 the
+  strain does not return (−0.007 … +0.0004), as in Fig. 6.  The 100-cube packings are strongly
+  ordered and slip at 0.005–0.05, or flow (stopped as "flowed").
 """
 
 

@@ -86,6 +86,14 @@ def test_detect_yield_on_known_series():
     first[0] *= 30.0
     assert detect_yield(tau, first, 5.0) == 0
     assert detect_yield(tau[:2], first[:2], 5.0) is None      # too few steps for a verdict
+    from granular.protocols.shear import largest_rearrangement
+
+    two = elastic.copy()
+    two[4] *= 7.0
+    two[12] *= 40.0
+    assert detect_yield(tau, two, 5.0) == 4                    # the first event …
+    k, ratio = largest_rearrangement(tau, two)
+    assert k == 12 and ratio == pytest.approx(40.0, rel=0.05)  # … and the largest
     ramp = np.linspace(0.1, 1.0, 10)
     vol = np.array([1, 2, 3, 4, 5, 4.5, 6, 7, 8, 9.0])
     assert contraction_onset(ramp, vol) == 5

@@ -159,6 +159,21 @@ def detect_yield(stress, measure, factor, moved=None, min_steps=3):
     return int(keep[hits[0]]) if len(hits) else None
 
 
+def largest_rearrangement(stress, measure, moved=None, min_steps=3):
+    """The step whose rearrangement per unit stress step is largest, and that rate over the
+    path's median (a macroscopic reorganization stands out as the largest event, while the
+    first one above the threshold may be a small precursor); ``(None, nan)`` without a verdict."""
+    keep, ds = _merged_steps(stress, moved)
+    m = np.asarray(measure, dtype=float)[keep]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rate = np.where(ds > 0, m / ds, np.nan)
+    ok = np.isfinite(rate)
+    if ok.sum() < min_steps or not np.median(rate[ok]) > 0:
+        return None, float("nan")
+    k = int(np.nanargmax(np.where(ok, rate, np.nan)))
+    return int(keep[k]), float(rate[k] / np.median(rate[ok]))
+
+
 def contraction_onset(stress, volumetric, moved=None, relative=0.01):
     """First step of the first loading branch (``|Δτ|`` growing from zero) at which the
     volume shrinks after having dilated (the paper's reading of cube yield, Fig. 6), by more
@@ -311,6 +326,7 @@ def _shear_summary(proto, results):
     active = np.array([int(r.get("iterations", 1)) > 0 for r in results[1:]], dtype=bool)
     k = detect_yield(dtau, moved, proto.params.yield_factor, moved=active)
     c = contraction_onset(dtau, vol, moved=active)
+    big, big_ratio = largest_rearrangement(dtau, moved, moved=active)
     with np.errstate(divide="ignore", invalid="ignore"):
         # stresses are compression-positive (like the pressure) while the metric strain is
         # extension-positive, so a stable solid has dΔτ/dε < 0: G is reported positive.
@@ -325,5 +341,8 @@ def _shear_summary(proto, results):
             "shear_modulus_after_yield": float(np.median(post)) if len(post) else float("nan"),
             "yield_step": -1 if k is None else int(k + 1),
             "yield_stress_ratio": float("nan") if k is None else float(dtau[k] / pressure),
+            "largest_rearrangement_step": -1 if big is None else int(big + 1),
+            "largest_rearrangement_stress_ratio": float("nan") if big is None else float(dtau[big] / pressure),
+            "largest_rearrangement_ratio": big_ratio,
             "contraction_step": -1 if c is None else int(c + 1),
             "contraction_stress_ratio": float("nan") if c is None else float(dtau[c] / pressure)}
