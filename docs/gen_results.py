@@ -177,7 +177,9 @@ def _shear_extras(d) -> dict:
         k = detect_yield(tau[:n], m[:n], factor, moved=moved[:n])
         c = contraction_onset(tau[:n], np.asarray(d["volumetric_strain"], dtype=float)[:n], moved=moved[:n])
         out["yield_stress_ratio"] = float("nan") if k is None else float(tau[k] / p)
-        big, ratio = largest_rearrangement(tau[:n], m[:n], moved=moved[:n])
+        proto = spec.get("protocol", {})
+        n_load = min(n, int(proto.get("steps", n))) if proto.get("kind") == "shear-ramp" else n
+        big, ratio = largest_rearrangement(tau[:n_load], m[:n_load], moved=moved[:n_load])
         out["largest_ratio"] = float("nan") if big is None else float(tau[big] / p)
         out["largest_size"] = ratio
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -541,15 +543,16 @@ NOTES = """## Notes
   resolution), reorganizing by ε_xy ≈ −0.03, and is stiffer afterwards (G/p = 2.2, the paper's
   regime II); the other stays elastic to 2e-3 with G/p = 1.5, below the variable cell's — the
   paper's finding that fixed-cell packings are weaker and more compliant.
-  *Cubes, Fig. 6* (ramp up to τ/p = 0.05 and back): 400 cubes in steps of 0.0025 make their
-  first plastic events at τ/p = 0.025, 0.03 and 0.01 (three seeds); one of them contracts and
-  gains face–face contacts at its event (0.01: ⟨Z_ff⟩ 1.7 → 1.8, then 1.95 over the next events),
-  one contracts at 0.03, one keeps dilating to 0.05.  The paper reads yield at ≈ 0.035 for 1600
-  cubes as the point where the packing contracts and gains face–face contacts and order; here
-  ⟨Z_ff⟩ and S2 barely move for the seeds without a large event, and the first plastic event
-  comes earlier and scatters more in these smaller systems.  After the ramp back to τ = 0 the
-  strain does not return (−0.007 … +0.0004), as in Fig. 6.  The 100-cube packings are strongly
-  ordered and slip at 0.005–0.05, or flow (stopped as "flowed").
+  *Cubes, Fig. 6* (ramp up to τ/p = 0.05 in steps of 0.0025 and back).  1600 cubes (one seed,
+  24 CPU-minutes) follow the paper's account step by step: mild dilation with constant ⟨Z_ff⟩
+  and S2 (one small precursor event at 0.0075), then at τ/p = 0.0375 the largest rearrangement
+  of the path (111× the median step: ε_xy jumps from −0.0044 to −0.012), where the packing
+  contracts (ε_v −5.7e-3), gains face–face contacts (⟨Z_ff⟩ 1.74 → 1.83) and nematic order (S2
+  0.28 → 0.30) — the paper's yield at ≈ 0.035, to within the step.  On unloading neither the
+  strain (−0.009 left at τ = 0) nor S2 (0.31) returns, as in Fig. 6.  400 cubes make their first
+  plastic events at τ/p = 0.01–0.03 and their largest at 0.01–0.03 as well (three seeds): small
+  cells give way earlier and scatter more.  The 100-cube packings are strongly ordered and
+  slip at 0.005–0.05, or flow (stopped as "flowed").
 """
 
 

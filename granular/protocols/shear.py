@@ -326,7 +326,9 @@ def _shear_summary(proto, results):
     active = np.array([int(r.get("iterations", 1)) > 0 for r in results[1:]], dtype=bool)
     k = detect_yield(dtau, moved, proto.params.yield_factor, moved=active)
     c = contraction_onset(dtau, vol, moved=active)
-    big, big_ratio = largest_rearrangement(dtau, moved, moved=active)
+    # the largest event of the loading branch (a ramp's way back is not where it yields)
+    n_load = len(dtau) if not isinstance(proto, ShearRamp) else min(len(dtau), proto.params.steps)
+    big, big_ratio = largest_rearrangement(dtau[:n_load], moved[:n_load], moved=active[:n_load])
     with np.errstate(divide="ignore", invalid="ignore"):
         # stresses are compression-positive (like the pressure) while the metric strain is
         # extension-positive, so a stable solid has dΔτ/dε < 0: G is reported positive.
