@@ -157,38 +157,16 @@ def _shear_extras(d) -> dict:
     """G/p, the shear strain left where the path returns to τ = 0, and yield and contraction
     recomputed from the stored stages with the current detector (runs made by an earlier
     version keep comparable figures)."""
-    import json
+    from granular.protocols.shear import shear_events
 
-    from granular.protocols.shear import contraction_onset, detect_yield, largest_rearrangement
-
-    p = float(d["pressure_ext"])
+    p = float(d.get("stages", {}).get("0", {}).get("pressure_ext", d["pressure_ext"]))  # the jam's
     tau = np.asarray(d["shear_stress"], dtype=float)
     eps = np.asarray(d["shear_strain"], dtype=float)
-    out = {"G_over_p": float(d.get("shear_modulus", float("nan"))) / p,
-           "G_after_yield_over_p": float(d.get("shear_modulus_after_yield", float("nan"))) / p,
-           "residual_strain": float(eps[-1]) if eps.size and abs(tau[-1]) < 1e-12 * p else float("nan")}
-    stages = [d["stages"][str(k)] for k in range(1, len(d.get("stages", {})))]
-    if stages and all("nonaffine_rms" in s for s in stages):
-        spec = json.loads(d["spec"]) if isinstance(d.get("spec"), str) else d.get("spec", {})
-        factor = float(spec.get("protocol", {}).get("yield_factor", 5.0))
-        moved = np.array([int(s.get("iterations", 1)) > 0 for s in stages])
-        m = np.array([s["nonaffine_rms"] for s in stages], dtype=float)
-        n = min(len(m), len(tau))
-        k = detect_yield(tau[:n], m[:n], factor, moved=moved[:n])
-        c = contraction_onset(tau[:n], np.asarray(d["volumetric_strain"], dtype=float)[:n], moved=moved[:n])
-        out["yield_stress_ratio"] = float("nan") if k is None else float(tau[k] / p)
-        proto = spec.get("protocol", {})
-        n_load = min(n, int(proto.get("steps", n))) if proto.get("kind") == "shear-ramp" else n
-        big, ratio = largest_rearrangement(tau[:n_load], m[:n_load], moved=moved[:n_load])
-        out["largest_ratio"] = float("nan") if big is None else float(tau[big] / p)
-        out["largest_size"] = ratio
-        with np.errstate(divide="ignore", invalid="ignore"):
-            G = -np.diff(np.concatenate([[0.0], tau[:n]])) / np.diff(np.concatenate([[0.0], eps[:n]]))
-        pre, post = (G, G[:0]) if k is None else (G[:k], G[k + 1:])
-        pre, post = pre[np.isfinite(pre)], post[np.isfinite(post)]
-        out["G_over_p"] = float(np.median(pre)) / p if len(pre) else float("nan")
-        out["G_after_yield_over_p"] = float(np.median(post)) / p if len(post) else float("nan")
-        out["contraction_stress_ratio"] = float("nan") if c is None else float(tau[c] / p)
+    out = {"residual_strain": float(eps[-1]) if eps.size and abs(tau[-1]) < 1e-12 * p else float("nan")}
+    ev = shear_events(d)
+    out.update({"yield_stress_ratio": ev["yield_stress_ratio"], "contraction_stress_ratio": ev["contraction_stress_ratio"],
+                "largest_ratio": ev["largest_rearrangement_stress_ratio"], "largest_size": ev["largest_rearrangement_ratio"],
+                "G_over_p": ev["shear_modulus"] / p, "G_after_yield_over_p": ev["shear_modulus_after_yield"] / p})
     return out
 
 
@@ -493,15 +471,18 @@ NOTES = """## Notes
   paper's 0.627 is the threshold, compared here with the ladders' zero-depth intercept (three
   pressures 1e-4, 1e-5, 1e-6 Y; φ close to linear in the mean depth over them, see the ladder
   figure).  The seed spread is several times the fit errors.  N = 100 gives 0.641 ± 0.018
-  (1.5 standard errors above 0.627); see the table for N = 400.
-* **φ_J and ⟨Z_ff⟩ against s.** 200-grain ladders: φ_J ≈ 0.68 for the octahedron, ≈ 0.705 for
-  s = 0.25 and 0.5, then 0.75 for s = 0.75 and 1 — the paper's "marked increase near s ≈ 0.5"
-  (Fig. 7b).  At p = 1e-4 Y and N = 400, ⟨Z_ff⟩ is 0.52–0.60 for s ≤ 0.5 (paper ≈ 0.6) and
-  rises for s > 0.5 (1.7 and 3.1 at s = 0.75; 1.5 and 6.0 at s = 1, the second a strongly
-  ordered packing, S2 = 0.88), with face–face clusters that span the cell for every s > 0.5
-  packing and percolate (wrap) in two — the paper's cluster percolation for s > 0.5.  At
-  N = 100 the s = 0.75 packings all crystallized (a small-cell artefact, as the paper reports for
-  100 cubes) and are left out; one of the two s = 0.75 ladders at N = 200 did too.
+  (1.5 standard errors above 0.627), N = 400 gives 0.633 ± 0.007 (4 seeds; 1.6 standard errors
+  above, 1 % high) — the paper's φ_J, reproduced within the seed spread.
+* **φ_J and ⟨Z_ff⟩ against s.** 200-grain ladders (3 seeds): φ_J = 0.682 for the octahedron,
+  0.707 and 0.703 for s = 0.25 and 0.5, then 0.76 and 0.75 for s = 0.75 and 1 — the paper's
+  "marked increase near s ≈ 0.5" (Fig. 7b).  At p = 1e-4 Y and N = 400 (4 seeds), ⟨Z_ff⟩ is
+  0.48–0.73 for s ≤ 0.5 (mean 0.58; paper ≈ 0.6) and rises for s > 0.5: 1.6–3.1 at s = 0.75
+  (a fourth seed crystallized), 1.5–1.7 at s = 1 and 6.0 for one strongly ordered packing
+  (S2 = 0.88) — the paper's rise toward ≈ 2.  Face–face clusters span the cell in every s > 0.5
+  packing and in none below, and percolate (wrap) in two of the seven non-crystalline ones —
+  the paper's cluster percolation for s > 0.5 (pictures below).  At N = 100 the s = 0.75
+  packings all crystallized (a small-cell artefact, as the paper reports for 100 cubes) and are
+  left out; one of the three s = 0.75 ladders at N = 200 did too.
 * **Translational order T — not reproducible from the paper's definition.**  The issue and the
   paper's footnote integrate |g − 1| from r_min = R_min to 4 R_min, 2 R_min being the least
   centroid distance; that is the analysis default.  But g ≈ 0 on [R_min, 2 R_min] (no two
@@ -546,12 +527,12 @@ NOTES = """## Notes
   *Cubes, Fig. 6* (ramp up to τ/p = 0.05 in steps of 0.0025 and back).  1600 cubes (one seed,
   24 CPU-minutes) follow the paper's account step by step: mild dilation with constant ⟨Z_ff⟩
   and S2 (one small precursor event at 0.0075), then at τ/p = 0.0375 the largest rearrangement
-  of the path (111× the median step: ε_xy jumps from −0.0044 to −0.012), where the packing
+  of the loading (102× the median step: ε_xy jumps from −0.0044 to −0.012), where the packing
   contracts (ε_v −5.7e-3), gains face–face contacts (⟨Z_ff⟩ 1.74 → 1.83) and nematic order (S2
   0.28 → 0.30) — the paper's yield at ≈ 0.035, to within the step.  On unloading neither the
   strain (−0.009 left at τ = 0) nor S2 (0.31) returns, as in Fig. 6.  400 cubes make their first
-  plastic events at τ/p = 0.01–0.03 and their largest at 0.01–0.03 as well (three seeds): small
-  cells give way earlier and scatter more.  The 100-cube packings are strongly ordered and
+  plastic events at τ/p = 0.01–0.03 and their largest at 0.0175–0.03 (three seeds): small cells
+  give way earlier and scatter more.  The 100-cube packings are strongly ordered and
   slip at 0.005–0.05, or flow (stopped as "flowed").
 """
 

@@ -136,6 +136,23 @@ def test_shear_ramp_detects_a_plastic_rearrangement():
     assert s["shear_modulus"] > 0
 
 
+def test_shear_events_of_a_stored_run_match_its_summary(tmp_path):
+    """The figures recomputed from a run file's stages (for plots and older files) are the
+    ones the run itself reported."""
+    from granular.io.hdf5 import read_run
+    from granular.protocols.shear import shear_events
+
+    spec = RunSpec.from_data(_spheres(
+        protocol={"kind": "shear-ramp", "max_ratio": 0.06, "steps": 6, "back": True},
+        convergence={"force": 1e-8, "stress": 1e-8, "max_iterations": 20000}))
+    out = tmp_path / "ramp.h5"
+    s = granular.run(spec, out=out).summary
+    ev = shear_events(read_run(out))
+    assert s["yield_step"] > 0
+    for key, val in ev.items():
+        assert (val == s[key]) or (np.isnan(val) and np.isnan(s[key])), key
+
+
 def test_shear_ramp_beyond_yield_stops_as_flowed():
     spec = RunSpec.from_data(_spheres(
         protocol={"kind": "shear-ramp", "max_ratio": 2.0, "steps": 4, "back": False},

@@ -291,15 +291,23 @@ def _shear(plt, data, path):
     fourth = zff is not None or s2 is not None
     fig, axes = plt.subplots(1, 4 if fourth else 3, figsize=(17 if fourth else 13, 3.6))
     a, b, c = axes[0], axes[1], axes[2]
-    k = int(data.get("yield_step", -1))
+    from ..protocols.shear import shear_events
+
+    ev = shear_events(data) if "stages" in data else {}   # current criteria, also for older files
+    k = int(ev.get("yield_step", data.get("yield_step", -1)))
+    big = int(ev.get("largest_rearrangement_step", data.get("largest_rearrangement_step", -1)))
     t = np.arange(1, len(eps) + 1)
     # (a) Lissajous curve (paper Fig. 4b)
     a.plot(eps, dtau, "o-", ms=3, lw=1.0, color="k")
     a.set_xlabel("shear strain ε_xy")
     a.set_ylabel("Δτ_xy / p")
     if k > 0:
-        a.plot(eps[k - 1], dtau[k - 1], "r*", ms=10, label=f"yield (step {k})")
-        a.legend()
+        a.plot(eps[k - 1], dtau[k - 1], "r*", ms=10, label=f"first plastic event (step {k})")
+    if big > 0 and big != k:
+        a.plot(eps[big - 1], dtau[big - 1], "D", color="tab:purple", ms=7,
+               label=f"largest rearrangement (step {big})")
+    if k > 0 or big > 0:
+        a.legend(loc="best", fontsize="small")
     # (b) strains against pseudo-time, the applied stress behind (paper Fig. 4a)
     b.plot(t, eps, "o-", ms=3, lw=1.0, color="k", label="ε_xy")
     b.set_xlabel("pseudo-time step")
@@ -320,7 +328,10 @@ def _shear(plt, data, path):
         cm.grid(False)
         if k > 0:
             cm.plot(t[k - 1], moved[k - 1], "r*", ms=10)
-        c.legend(handles=c.get_lines() + cm.get_lines(), loc="best")
+        if big > 0 and big != k:
+            cm.plot(t[big - 1], moved[big - 1], "D", color="tab:purple", ms=7)
+        labelled = [ln for ln in c.get_lines() + cm.get_lines() if not ln.get_label().startswith("_")]
+        c.legend(handles=labelled, loc="best", fontsize="small")
     if fourth:
         # like paper Fig. 6: ⟨Z_ff⟩ and S2 along the stress path (stage 0 = the jammed state)
         d = axes[3]

@@ -174,6 +174,53 @@ def largest_rearrangement(stress, measure, moved=None, min_steps=3):
     return int(keep[k]), float(rate[k] / np.median(rate[ok]))
 
 
+def shear_events(data: dict) -> dict:
+    """Yield, largest rearrangement, contraction onset and the differential moduli of a
+    stored shear run, recomputed from its stages with the current criteria (``data`` as
+    :func:`granular.io.hdf5.read_run` returns it; older files keep comparable figures)."""
+    import json
+
+    stages = [data["stages"][str(k)] for k in range(1, len(data.get("stages", {})))]
+    n = min(len(data["shear_stress"]), len(stages))
+    spec = json.loads(data["spec"]) if isinstance(data.get("spec"), str) else data.get("spec", {})
+    proto = spec.get("protocol", {})
+    n_load = min(n, int(proto.get("steps", n))) if proto.get("kind") == "shear-ramp" else n
+    measure = [s.get("nonaffine_rms", np.nan) for s in stages[:n]]
+    p = float(data.get("stages", {}).get("0", {}).get("pressure_ext", data["pressure_ext"]))  # the jam's
+    return _events(p, np.asarray(data["shear_stress"], dtype=float)[:n],
+                   np.asarray(data["shear_strain"], dtype=float)[:n],
+                   np.asarray(data["volumetric_strain"], dtype=float)[:n], np.asarray(measure, dtype=float),
+                   np.array([int(s.get("iterations", 1)) > 0 for s in stages[:n]]),
+                   float(proto.get("yield_factor", 5.0)), n_load)
+
+
+def _events(pressure, dtau, eps, vol, measure, active, factor, n_load) -> dict:
+    """The shear summary's event figures (1-based steps, ``-1``: none; stresses over p)."""
+    nan = float("nan")
+    known = len(measure) and np.all(np.isfinite(measure))
+    k = detect_yield(dtau, measure, factor, moved=active) if known else None
+    c = contraction_onset(dtau, vol, moved=active)
+    # the largest event of the loading branch (a ramp's way back is not where it yields)
+    big, big_ratio = (largest_rearrangement(dtau[:n_load], measure[:n_load], moved=active[:n_load])
+                      if known else (None, nan))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        # stresses are compression-positive (like the pressure) while the metric strain is
+        # extension-positive, so a stable solid has dΔτ/dε < 0: G is reported positive.
+        G = -np.diff(np.concatenate([[0.0], dtau])) / np.diff(np.concatenate([[0.0], eps]))
+    pre = G[: k if k is not None else len(G)]
+    pre = pre[np.isfinite(pre)]
+    post = G[k + 1:] if k is not None else G[:0]   # regime II of the paper's Fig. 4
+    post = post[np.isfinite(post)]
+    step = lambda j: -1 if j is None else int(j + 1)  # noqa: E731
+    ratio = lambda j: nan if j is None else float(dtau[j] / pressure)  # noqa: E731
+    return {"shear_modulus": float(np.median(pre)) if len(pre) else nan,
+            "shear_modulus_after_yield": float(np.median(post)) if len(post) else nan,
+            "yield_step": step(k), "yield_stress_ratio": ratio(k),
+            "largest_rearrangement_step": step(big), "largest_rearrangement_stress_ratio": ratio(big),
+            "largest_rearrangement_ratio": big_ratio,
+            "contraction_step": step(c), "contraction_stress_ratio": ratio(c)}
+
+
 def contraction_onset(stress, volumetric, moved=None, relative=0.01):
     """First step of the first loading branch (``|Δτ|`` growing from zero) at which the
     volume shrinks after having dilated (the paper's reading of cube yield, Fig. 6), by more
@@ -319,32 +366,13 @@ def _flowed(proto, results):
 def _shear_summary(proto, results):
     if len(results) < 2:
         return {"shear_steps": 0}
-    pressure = results[0]["pressure_ext"]
     eps, vol = strain_path(results, proto.params.component)
     dtau = np.array(proto._dtau[1:len(results)])
     moved = np.array([r.get("nonaffine_rms", np.nan) for r in results[1:]], dtype=float)
     active = np.array([int(r.get("iterations", 1)) > 0 for r in results[1:]], dtype=bool)
-    k = detect_yield(dtau, moved, proto.params.yield_factor, moved=active)
-    c = contraction_onset(dtau, vol, moved=active)
-    # the largest event of the loading branch (a ramp's way back is not where it yields)
     n_load = len(dtau) if not isinstance(proto, ShearRamp) else min(len(dtau), proto.params.steps)
-    big, big_ratio = largest_rearrangement(dtau[:n_load], moved[:n_load], moved=active[:n_load])
-    with np.errstate(divide="ignore", invalid="ignore"):
-        # stresses are compression-positive (like the pressure) while the metric strain is
-        # extension-positive, so a stable solid has dΔτ/dε < 0: G is reported positive.
-        G = -np.diff(np.concatenate([[0.0], dtau])) / np.diff(np.concatenate([[0.0], eps]))
-    pre = G[: k if k is not None else len(G)]
-    pre = pre[np.isfinite(pre)]
-    post = G[k + 1:] if k is not None else G[:0]   # regime II of the paper's Fig. 4
-    post = post[np.isfinite(post)]
-    return {"shear_steps": int(len(eps)), "shear_stress": dtau.tolist(), "shear_strain": eps.tolist(),
-            "volumetric_strain": vol.tolist(), "nonaffine_rms": moved.tolist(),
-            "shear_modulus": float(np.median(pre)) if len(pre) else float("nan"),
-            "shear_modulus_after_yield": float(np.median(post)) if len(post) else float("nan"),
-            "yield_step": -1 if k is None else int(k + 1),
-            "yield_stress_ratio": float("nan") if k is None else float(dtau[k] / pressure),
-            "largest_rearrangement_step": -1 if big is None else int(big + 1),
-            "largest_rearrangement_stress_ratio": float("nan") if big is None else float(dtau[big] / pressure),
-            "largest_rearrangement_ratio": big_ratio,
-            "contraction_step": -1 if c is None else int(c + 1),
-            "contraction_stress_ratio": float("nan") if c is None else float(dtau[c] / pressure)}
+    out = {"shear_steps": int(len(eps)), "shear_stress": dtau.tolist(), "shear_strain": eps.tolist(),
+           "volumetric_strain": vol.tolist(), "nonaffine_rms": moved.tolist()}
+    out.update(_events(results[0]["pressure_ext"], dtau, eps, vol, moved, active,
+                       proto.params.yield_factor, n_load))
+    return out
