@@ -495,8 +495,8 @@ NOTES = """## Notes
   lower it to ≈ 0.11.  Only a window twice as long, [2, 8] R_min, comes to the paper's magnitude
   (0.05–0.085, by bin width; table below).  So T depends strongly on choices the paper does not
   state (bins, and a window other than the one written), and its 0.064 is not reproduced; the
-  default stays as specified, `lower`, `upper` and `bins` are parameters, and the ordering
-  between packings (T falls with N, as in the paper's Fig. 2b) holds for each choice.
+  default stays as specified, `lower`, `upper` and `bins` are parameters, and for both
+  windows of the table T falls with N, as in the paper's Fig. 2b.
 * **Cell shape.** Tetrahedra jammed in a fixed-shape (cubic) cell give ⟨Z_ff⟩ = 1.17 ± 0.06 at
   N = 400 against 1.23 ± 0.02 in the variable cell, and carry a residual shear stress
   τ_max/p = 0.022 (0.058 at N = 100): the fixed cell's shear stress falls with N and ⟨Z_ff⟩ is
@@ -509,7 +509,7 @@ NOTES = """## Notes
   `rotation`), 0.47, 0.30, 0.86 with the caps ×4 and 0.60, 0.69, 0.37 with the caps ×¼ — no
   trend, a path-to-path spread of ±0.2 at this N (`python benchmarks/cube_order_vs_step_caps.py`,
   ≈ 10 CPU-minutes).  So a different
-  optimizer path (the paper's L-BFGS had no such caps) can plausibly account for the paper's
+  optimizer path (the paper does not describe step caps) can plausibly account for the paper's
   lower S2; it is not resolved here.  ⟨Z_ff⟩ = 1.84 ± 0.10 at N = 1600 (paper ≈ 2).  At N = 100
   two of three seeds crystallized (left out), as the paper found for small cube systems.
 * **Yield under shear.**  The built-in detector flags the first step whose non-affine motion of
