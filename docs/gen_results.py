@@ -524,13 +524,16 @@ NOTES = """## Notes
   resolution), reorganizing by ε_xy ≈ −0.03, and is stiffer afterwards (G/p = 2.2, the paper's
   regime II); the other stays elastic to 2e-3 with G/p = 1.5, below the variable cell's — the
   paper's finding that fixed-cell packings are weaker and more compliant.
-  *Cubes, Fig. 6* (ramp up to τ/p = 0.05 in steps of 0.0025 and back).  1600 cubes (one seed,
-  24 CPU-minutes) follow the paper's account step by step: mild dilation with constant ⟨Z_ff⟩
-  and S2 (one small precursor event at 0.0075), then at τ/p = 0.0375 the largest rearrangement
-  of the loading (102× the median step: ε_xy jumps from −0.0044 to −0.012), where the packing
-  contracts (ε_v −5.7e-3), gains face–face contacts (⟨Z_ff⟩ 1.74 → 1.83) and nematic order (S2
-  0.28 → 0.30) — the paper's yield at ≈ 0.035, to within the step.  On unloading neither the
-  strain (−0.009 left at τ = 0) nor S2 (0.31) returns, as in Fig. 6.  400 cubes make their first
+  *Cubes, Fig. 6* (ramp up to τ/p = 0.05 in steps of 0.0025 and back).  1600 cubes (two seeds,
+  23 CPU-minutes each) follow the paper's account: mild dilation with constant ⟨Z_ff⟩ and S2
+  (a small precursor event at 0.0075 in both), then the largest rearrangement of the loading —
+  at τ/p = 0.0375 (seed 1; 102× the median step, ε_xy jumps from −0.0044 to −0.012) and 0.0225
+  (seed 3; 98×) — where the packing contracts (ε_v −5.7e-3 and −5.2e-3), gains face–face
+  contacts (⟨Z_ff⟩ 1.74 → 1.83 and 1.79 → 1.90) and nematic order (S2 0.28 → 0.30 and 0.26 →
+  0.30): the paper's yield at ≈ 0.035 (one realization shown), with a seed-to-seed spread of
+  0.015 here.  On unloading neither the strain (−0.009 and −0.002 left at τ = 0) nor S2
+  returns, as in Fig. 6.
+  400 cubes make their first
   plastic events at τ/p = 0.01–0.03 and their largest at 0.0175–0.03 (three seeds): small cells
   give way earlier and scatter more.  The 100-cube packings are strongly ordered and
   slip at 0.005–0.05, or flow (stopped as "flowed").
