@@ -22,39 +22,35 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 FIGS = HERE / "figures"
 
-# folder name → (sweep spec, what it reproduces)
+# folder name (= the sweep spec examples/sweeps/<name>.json and its output folder) → what it reproduces
 SWEEPS = {
-    "paper_tetrahedra": ("examples/sweeps/paper_tetrahedra.json", "100 tetrahedra, variable cell (Figs. 1c, 2, 3a)"),
-    "paper_tetrahedra_400": ("examples/sweeps/paper_tetrahedra_400.json", "400 tetrahedra, variable cell (Figs. 2, 3a)"),
-    "paper_tetrahedra_1600": ("examples/sweeps/paper_tetrahedra_1600.json", "1600 tetrahedra, variable cell (Figs. 1c, 2)"),
-    "paper_tetrahedra_fixed_shape": ("examples/sweeps/paper_tetrahedra_fixed_shape.json",
-                                     "100 tetrahedra, fixed-shape (cubic) cell (Fig. 3a)"),
-    "paper_tetrahedra_fixed_shape_400": ("examples/sweeps/paper_tetrahedra_fixed_shape_400.json",
-                                         "400 tetrahedra, fixed-shape (cubic) cell (Fig. 3a)"),
-    "paper_tetrahedra_ladder": ("examples/sweeps/paper_tetrahedra_ladder.json",
-                                "100 tetrahedra, jamming threshold φ_J by a pressure ladder (Fig. 2b)"),
-    "paper_tetrahedra_ladder_400": ("examples/sweeps/paper_tetrahedra_ladder_400.json",
-                                    "400 tetrahedra, jamming threshold φ_J by a pressure ladder (Fig. 2b)"),
-    "paper_cubes_variable": ("examples/sweeps/paper_cubes_variable.json", "100 cubes, variable cell (Fig. 5)"),
-    "paper_cubes_400": ("examples/sweeps/paper_cubes_400.json", "400 cubes, variable cell (Fig. 5)"),
-    "paper_cubes_1600": ("examples/sweeps/paper_cubes_1600.json", "1600 cubes, variable cell (Fig. 5)"),
-    "paper_octahedral": ("examples/sweeps/paper_octahedral.json", "100 grains of the octahedral family s = 0…1 (Figs. 7, 8)"),
-    "paper_octahedral_400": ("examples/sweeps/paper_octahedral_400.json",
-                             "400 grains of the octahedral family s = 0…1 (Figs. 7, 8)"),
-    "paper_octahedral_ladder_200": ("examples/sweeps/paper_octahedral_ladder_200.json",
-                                    "200 grains of the octahedral family, φ_J by a pressure ladder (Fig. 7b)"),
-    "paper_tetrahedra_oscillatory_shear": ("examples/sweeps/paper_tetrahedra_oscillatory_shear.json",
-                                           "100 tetrahedra, oscillatory shear (Fig. 4)"),
-    "paper_tetrahedra_oscillatory_shear_fixed_cell": (
-        "examples/sweeps/paper_tetrahedra_oscillatory_shear_fixed_cell.json",
-        "100 tetrahedra jammed in a fixed-shape cell, then sheared with the cell free, Δτ/p = 2e-3 (Fig. 4)"),
-    "paper_cubes_shear_ramp": ("examples/sweeps/paper_cubes_shear_ramp.json",
-                               "100 cubes, shear ramp to τ_xy/p = 0.05 and back (Fig. 6)"),
-    "paper_cubes_shear_ramp_1600": ("examples/sweeps/paper_cubes_shear_ramp_1600.json",
-                                    "1600 cubes, shear ramp to τ_xy/p = 0.05 in steps of 0.0025 and back (Fig. 6)"),
-    "paper_cubes_shear_ramp_400": ("examples/sweeps/paper_cubes_shear_ramp_400.json",
-                                   "400 cubes, shear ramp to τ_xy/p = 0.05 in steps of 0.0025 and back (Fig. 6)"),
+    "paper_tetrahedra": "100 tetrahedra, variable cell (Figs. 1c, 2, 3a)",
+    "paper_tetrahedra_400": "400 tetrahedra, variable cell (Figs. 2, 3a)",
+    "paper_tetrahedra_1600": "1600 tetrahedra, variable cell (Figs. 1c, 2)",
+    "paper_tetrahedra_fixed_shape": "100 tetrahedra, fixed-shape (cubic) cell (Fig. 3a)",
+    "paper_tetrahedra_fixed_shape_400": "400 tetrahedra, fixed-shape (cubic) cell (Fig. 3a)",
+    "paper_tetrahedra_ladder": "100 tetrahedra, jamming threshold φ_J by a pressure ladder (Fig. 2b)",
+    "paper_tetrahedra_ladder_400": "400 tetrahedra, jamming threshold φ_J by a pressure ladder (Fig. 2b)",
+    "paper_cubes_variable": "100 cubes, variable cell (Fig. 5)",
+    "paper_cubes_400": "400 cubes, variable cell (Fig. 5)",
+    "paper_cubes_1600": "1600 cubes, variable cell (Fig. 5)",
+    "paper_octahedral": "100 grains of the octahedral family s = 0…1 (Figs. 7, 8)",
+    "paper_octahedral_400": "400 grains of the octahedral family s = 0…1 (Figs. 7, 8)",
+    "paper_octahedral_ladder_200": "200 grains of the octahedral family, φ_J by a pressure ladder (Fig. 7b)",
+    "paper_tetrahedra_oscillatory_shear": "100 tetrahedra, oscillatory shear (Fig. 4)",
+    "paper_tetrahedra_oscillatory_shear_fixed_cell":
+        "100 tetrahedra jammed in a fixed-shape cell, then sheared with the cell free, Δτ/p = 2e-3 (Fig. 4)",
+    "paper_cubes_shear_ramp": "100 cubes, shear ramp to τ_xy/p = 0.05 and back (Fig. 6)",
+    "paper_cubes_shear_ramp_1600":
+        "1600 cubes, shear ramp to τ_xy/p = 0.05 in steps of 0.0025 and back (Fig. 6)",
+    "paper_cubes_shear_ramp_400":
+        "400 cubes, shear ramp to τ_xy/p = 0.05 in steps of 0.0025 and back (Fig. 6)",
 }
+
+
+def _spec_path(name: str) -> str:
+    return f"examples/sweeps/{name}.json"
+
 
 COLUMNS = [("density", "φ (p = 1e-4 Y)", "{:.4f}"), ("contacts.contact_number", "Z", "{:.2f}"),
            ("face-contacts.Z_ff", "⟨Z_ff⟩", "{:.2f}"), ("translational-order.T", "T (r_min = R_min)", "{:.3f}"),
@@ -86,13 +82,11 @@ def _fmt(v, f):
     return "—" if math.isnan(x) else f.format(x)
 
 
-def _t_from_2rmin(h5) -> tuple[float, float]:
-    """T integrated over [2 R_min, 4 R_min] from the g(r) stored by translational-order, and
-    its counting-noise floor (the analysis's ideal-gas expectation, over the same limits)."""
-    from granular.analyses.structure import translational_order
-    from granular.io.hdf5 import read_run
+def _t_from_2rmin(d) -> tuple[float, float]:
+    """T integrated over [2 R_min, 4 R_min] from the g(r) stored by translational-order in the
+    run data ``d``, and its counting-noise floor over the same limits."""
+    from granular.analyses.structure import ideal_gas_abs_deviation, translational_order
 
-    d = read_run(h5)
     a = d.get("analysis", {}).get("translational-order")
     if not a or "g" not in a:
         return float("nan"), float("nan")
@@ -101,10 +95,8 @@ def _t_from_2rmin(h5) -> tuple[float, float]:
     T = translational_order(r, np.asarray(a["g"]), 2.0 * rm, hi)
     n = int(np.asarray(d["state"]["positions"]).shape[0])
     vol = abs(float(np.linalg.det(np.asarray(d["state"]["cell"], dtype=float))))
-    edges = np.linspace(0.0, hi, r.size + 1)
-    ideal = 0.5 * n * (n - 1) * 4.0 * np.pi / 3.0 * np.diff(edges ** 3) / vol
-    floor = np.sqrt(2.0 / np.pi) / np.sqrt(np.maximum(ideal, 1e-300))
-    return T, translational_order(r, 1.0 + np.minimum(floor, 1.0), 2.0 * rm, hi)
+    floor = ideal_gas_abs_deviation(np.linspace(0.0, hi, r.size + 1), n, vol)
+    return T, translational_order(r, floor, 2.0 * rm, hi)
 
 
 T_WINDOWS = ((1, 4), (2, 4), (2, 8))   # integration windows of T, in R_min
@@ -118,7 +110,8 @@ def t_windows(folder: Path) -> list[str]:
     import h5py
 
     import granular
-    from granular.analyses.structure import r_min_of, radial_distribution, translational_order
+    from granular.analyses.structure import (ideal_gas_abs_deviation, r_min_of, radial_distribution,
+                                             translational_order)
     from granular.io.hdf5 import read_state
 
     vals = {}
@@ -133,9 +126,7 @@ def t_windows(folder: Path) -> list[str]:
             hi = max(w[1] for w in T_WINDOWS) * rm
             bins = int(round(per * hi / rm))
             rdf = radial_distribution(st.fractional, st.cell, hi, bins)
-            edges = np.linspace(0.0, hi, bins + 1)
-            ideal = 0.5 * n * (n - 1) * 4.0 * np.pi / 3.0 * np.diff(edges ** 3) / vol
-            floor = 1.0 + np.minimum(np.sqrt(2.0 / np.pi) / np.sqrt(ideal), 1.0)
+            floor = ideal_gas_abs_deviation(rdf["r_edges"], n, vol)
             for lo, up in T_WINDOWS:
                 vals.setdefault((lo, up, per), []).append(translational_order(rdf["r"], rdf["g"], lo * rm, up * rm))
                 vals.setdefault((lo, up, per, "floor"), []).append(translational_order(rdf["r"], floor, lo * rm, up * rm))
@@ -175,12 +166,13 @@ def load(folder: Path) -> list[dict]:
     for r in rows:
         h5 = folder / r.get("file", "")
         r["_file"] = h5 if r.get("file") and h5.is_file() else None
-        if r.get("translational-order.T") not in (None, "") and h5.is_file():
-            r["T2"], r["T2_noise_floor"] = _t_from_2rmin(h5)
-        if h5.is_file() and r.get("protocol_kind") is None:
+        if r["_file"] is not None:
             from granular.io.hdf5 import read_run
 
-            d = read_run(h5)
+            d = read_run(h5)  # once per run: T, shear figures and the jammed stage come from it
+            r["_jammed"] = d.get("stages", {}).get("0", {})
+            if r.get("translational-order.T") not in (None, ""):
+                r["T2"], r["T2_noise_floor"] = _t_from_2rmin(d)
             if "shear_strain" in d and "volumetric_strain" in d:
                 r.update(_shear_extras(d))
             r.setdefault("shear_steps", d.get("shear_steps"))
@@ -324,15 +316,10 @@ def _n(rows) -> str:
 def _shear_rows(rows, step) -> list[str]:
     """One line per seed: the jammed state, the yield step (non-affine jump), the onset of
     contraction, or how the path ended."""
-    from granular.io.hdf5 import read_run
-
     per = []
     for r in rows:
-        h5 = r.get("_file")
-        phi0 = s20 = float("nan")
-        if h5:
-            st0 = read_run(h5).get("stages", {}).get("0", {})
-            phi0, s20 = _num(st0.get("density")), _num(st0.get("nematic.S2"))
+        st0 = r.get("_jammed", {})
+        phi0, s20 = _num(st0.get("density")), _num(st0.get("nematic.S2"))
         head = f"seed {r['seed']} (φ = {phi0:.3f}" + (f", S2 = {s20:.2f}" if np.isfinite(s20) else "") + "): "
         y, c = _num(r.get("yield_stress_ratio")), _num(r.get("contraction_stress_ratio"))
         bits = [f"first plastic event {y:.4g}" if np.isfinite(y) else "no plastic event"]
@@ -448,8 +435,8 @@ def comparison(data: dict) -> list[str]:
         with_wall=False)
     out = ["| quantity | paper | granular (mean ± seed std) | N | wall | regenerate |", "|---|---|---|---|---|---|"]
     for q, p, g, n, w, f in rows:
-        cmd = (f"`granular sweep {SWEEPS[f][0]} --out /tmp/{f} --workers 2`" if f in data
-               else f"not run (`granular sweep {SWEEPS[f][0]} --out /tmp/{f} --workers 2`)")
+        cmd = (f"`granular sweep {_spec_path(f)} --out /tmp/{f} --workers 2`" if f in data
+               else f"not run (`granular sweep {_spec_path(f)} --out /tmp/{f} --workers 2`)")
         out.append(f"| {q} | {p} | {g} | {n} | {w} | {cmd} |")
     return out
 
@@ -554,7 +541,7 @@ def main(argv):
            *t_windows(root / "paper_tetrahedra_1600"), "",
            "## Figures", "", *figures(root, data), "## Per-run tables", ""]
     for name, rows in data.items():
-        out += [f"### `{name}` — {SWEEPS[name][1]}", "", f"`granular sweep {SWEEPS[name][0]} --out {root / name} "
+        out += [f"### `{name}` — {SWEEPS[name]}", "", f"`granular sweep {_spec_path(name)} --out {root / name} "
                 "--workers 2`", "", table(rows), ""]
     (HERE / "results.md").write_text("\n".join(out))
 

@@ -29,6 +29,9 @@ def _json_default(o):
 
 
 def _clean(v):
+    """A JSON-safe scalar: NumPy scalars as Python ones, NaN and ±inf as ``None``."""
+    if hasattr(v, "item") and not isinstance(v, (list, dict, str)):
+        v = v.item()
     if isinstance(v, float) and not math.isfinite(v):
         return None
     return v

@@ -103,9 +103,10 @@ class EnthalpyProblem:
     def __init__(self, state: State, potential, broad_phase, cell, pressure: float,
                  deviatoric=None, limits: StepLimits | None = None,
                  tolerances: Tolerances | None = None):
-        reduced = state.reduced() if getattr(cell, "basis_independent", False) else state
+        M = state.reduction_basis() if cell.basis_independent else np.eye(3, dtype=np.int64)
+        reduced = state.transformed(np.eye(3), M)
         # the caller's lattice basis is h_caller = h_reduced · basis (integer, unimodular)
-        self.basis = np.rint(np.linalg.solve(reduced.cell, state.cell)).astype(np.int64)
+        self.basis = np.rint(np.linalg.inv(M)).astype(np.int64)
         state = reduced.symmetrized()
         # h_reduced = R h_sym: the symmetric parametrization may rotate the packing rigidly;
         # a deviatoric stress given in the caller's frame is rotated with it.

@@ -166,18 +166,18 @@ class Simulation:
             "stress_residual": res["stress"], "enthalpy": res["enthalpy"], "energy": res["energy"],
             "n_contacts": res["n_contacts"], "mean_contact_depth": depth,
             "contact_number": z_mean, "n_rattlers": int(n_rattlers),
-            "cell": problem.caller_state(x).cell.tolist(),  # the protocol's frame and basis
+            "cell": state.transformed(problem.frame_rotation, problem.basis).cell.tolist(),  # caller's frame
             "stress_int": problem.internal_stress(x).tolist(),  # same frame
             "cell_width_ratio": _cell_width_ratio(state.cell, problem.radii),
         }
 
 
 def _cell_width_ratio(h, radii) -> float:
-    """The cell's thinnest width (the least distance between opposite faces, ``V/|a×b|``)
-    over the largest grain's interaction diameter; below 1 a grain can touch its own image."""
-    V = abs(np.linalg.det(h))
-    areas = [np.linalg.norm(np.cross(h[:, a], h[:, b])) for a, b in ((0, 1), (1, 2), (0, 2))]
-    return float(V / max(areas) / (2.0 * float(np.max(radii))))
+    """The cell's thinnest width (the least distance between opposite faces) over the largest
+    grain's interaction diameter; below 1 a grain can touch its own image."""
+    from .broadphase.base import perpendicular_widths
+
+    return float(perpendicular_widths(h).min() / (2.0 * float(np.max(radii))))
 
 
 def _pairs(problem, state):

@@ -100,6 +100,10 @@ class State:
         path, or given by a user) otherwise cost precision: ``r = h s`` loses digits when
         the lattice vectors are many grain sizes long.
         """
+        return self.transformed(np.eye(3), self.reduction_basis())
+
+    def reduction_basis(self) -> np.ndarray:
+        """The unimodular ``M`` (integer, det +1) of :meth:`reduced`: ``h_reduced = h M``."""
         h = self.cell.copy()
         M = np.eye(3, dtype=np.int64)
         for _ in range(100):
@@ -115,14 +119,7 @@ class State:
                         changed = True
             if not changed:
                 break
-        if np.array_equal(M, np.eye(3, dtype=np.int64)):
-            return self.copy()
-        if round(np.linalg.det(M)) < 0:  # keep the handedness
-            M[:, 2] *= -1
-        h = self.cell @ M
-        s_new = np.linalg.solve(M.astype(float), self.fractional.T).T
-        return State(h, s_new, None if self.orientations is None else self.orientations.copy(),
-                     self.species.copy(), list(self.shapes))
+        return M  # each step is a shear of the basis: det M = +1, the handedness is kept
 
     def transformed(self, rotation: np.ndarray, basis: np.ndarray) -> "State":
         """The same packing seen in a rotated frame and another lattice basis.
@@ -152,8 +149,11 @@ class State:
             from scipy.spatial.transform import Rotation
             rot = Rotation.from_matrix(R) * Rotation.from_quat(q[:, [1, 2, 3, 0]])
             q = rot.as_quat()[:, [3, 0, 1, 2]]
-        s = self.fractional if np.array_equal(M, np.eye(3)) else np.linalg.solve(M.astype(float), self.fractional.T).T
-        return State(R @ self.cell @ M, s.copy(), q, self.species.copy(), list(self.shapes))
+        identity = np.array_equal(M, np.eye(3))
+        s = self.fractional if identity else np.linalg.solve(M.astype(float), self.fractional.T).T
+        cell = self.cell.copy() if identity else self.cell @ M
+        return State(cell if np.array_equal(R, np.eye(3)) else R @ cell, s.copy(), q, self.species.copy(),
+                     list(self.shapes))
 
     def symmetrized(self) -> "State":
         """The same packing with a symmetric cell matrix ``h = (hᵀh)^(1/2)``.
@@ -165,9 +165,6 @@ class State:
         R = self.cell @ np.linalg.inv(hs)
         if np.allclose(R, np.eye(3), atol=1e-13):
             return self.copy()
-        q = None
-        if self.orientations is not None:
-            from scipy.spatial.transform import Rotation
-            rot = Rotation.from_matrix(R.T) * Rotation.from_quat(self.orientations[:, [1, 2, 3, 0]])
-            q = rot.as_quat()[:, [3, 0, 1, 2]]
-        return State(hs, self.fractional.copy(), q, self.species.copy(), list(self.shapes))
+        out = self.transformed(R.T, np.eye(3, dtype=np.int64))
+        out.cell = hs  # Rᵀ h up to round-off; the exact symmetric root
+        return out

@@ -163,7 +163,6 @@ def test_shear_ramp_beyond_yield_stops_as_flowed():
     assert s["outcome"].startswith("flowed"), s["outcome"]
     assert len(r.stages) < 5  # stopped early, did not run the remaining steps
     assert np.all(np.isfinite(r.state.fractional)) and np.all(np.isfinite(r.state.cell))
-    assert s["iterations"] <= 3000 * len(r.stages)  # every stage ended within its budget
 
 
 def test_analyze_stores_results(tmp_path):

@@ -99,8 +99,6 @@ def assert_finite(result) -> None:
     for k, v in s.items():
         if isinstance(v, bool) or not isinstance(v, (int, float)):
             continue
-        if k == "mean_contact_depth" and s.get("n_contacts", 0) == 0:
-            continue  # known: NaN without contacts, see test_summary_has_no_nan_without_contacts
         assert not math.isnan(v), f"summary[{k!r}] is NaN"
         if math.isinf(v):
             assert k in RESIDUALS and s.get("n_contacts", 0) == 0 and not s["converged"], \

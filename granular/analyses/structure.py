@@ -112,6 +112,14 @@ def radial_distribution(fractional, cell, r_max: float, bins: int = 200) -> dict
             "coordination": coord, "number_density": n / V, "self_images": n_self}
 
 
+def ideal_gas_abs_deviation(r_edges, n: int, volume: float) -> np.ndarray:
+    """``1 + E|g − 1|`` per bin for an ideal gas of ``n`` points in ``volume`` (Poisson
+    counts: ``E|g − 1| ≈ sqrt(2/π) / sqrt(n_k)``, ``n_k`` the bin's expected pair count,
+    capped at 1): integrated by :func:`translational_order` it gives T's counting-noise floor."""
+    ideal = 0.5 * n * (n - 1) * 4.0 * np.pi / 3.0 * np.diff(np.asarray(r_edges, dtype=float) ** 3) / volume
+    return 1.0 + np.minimum(np.sqrt(2.0 / np.pi) / np.sqrt(np.maximum(ideal, 1e-300)), 1.0)
+
+
 def translational_order(r, g, r_min: float, r_max: float) -> float:
     """``T = 1/(r_max − r_min) ∫_{r_min}^{r_max} |g(r) − 1| dr`` (paper, Eq. (5)).
 
@@ -285,10 +293,8 @@ class TranslationalOrder(Analysis):
         lo, hi = p.lower * rm, p.upper * rm
         rdf = radial_distribution(st.fractional, st.cell, hi, p.bins)
         T = translational_order(rdf["r"], rdf["g"], lo, hi)
-        n = st.n_grains
-        ideal = 0.5 * n * (n - 1) * 4.0 * np.pi / 3.0 * np.diff(rdf["r_edges"] ** 3) / st.volume
-        floor = np.sqrt(2.0 / np.pi) / np.sqrt(np.maximum(ideal, 1e-300))
-        noise = translational_order(rdf["r"], 1.0 + np.minimum(floor, 1.0), lo, hi)
+        noise = translational_order(rdf["r"], ideal_gas_abs_deviation(rdf["r_edges"], st.n_grains, st.volume),
+                                    lo, hi)
         return {"applicable": True, "T": T, "T_noise_floor": noise, "r_min": rm, "integration_lower": lo, "integration_upper": hi,
                 "r": rdf["r"], "g": rdf["g"]}
 

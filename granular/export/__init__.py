@@ -21,7 +21,7 @@ that need them.
 """
 from __future__ import annotations
 
-from importlib import import_module
+from .._lazy import lazy_attributes
 
 _LAZY = {
     "export_gsd": "granular.export.gsd",
@@ -44,11 +44,4 @@ _LAZY = {
 __all__ = sorted(_LAZY)
 
 
-def __getattr__(name):
-    if name in _LAZY:
-        return getattr(import_module(_LAZY[name]), name)
-    raise AttributeError(f"module 'granular.export' has no attribute {name!r}")
-
-
-def __dir__():
-    return sorted(list(globals()) + list(_LAZY))
+__getattr__, __dir__ = lazy_attributes(__name__, _LAZY)

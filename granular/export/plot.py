@@ -56,7 +56,11 @@ def plot_file(path: str | Path, out: str | Path, kind: str = "history") -> dict:
 
     if kind not in KINDS or kind == "all":
         raise ValueError(f"plot: unknown figure {kind!r}; choose from {', '.join(KINDS)}")
-    data = read_run(path)
+    return _draw(read_run(path), path, out, kind)
+
+
+def _draw(data, path, out, kind) -> dict:
+    """Draw the figure ``kind`` of the run data ``data`` (read from ``path``) into ``out``."""
     plt = _pyplot()
     before = set(plt.get_fignums())
     try:
@@ -88,18 +92,21 @@ def plot_all(path: str | Path, out_dir: str | Path | None = None) -> list[dict]:
     """Every figure that applies to the run file ``path``, as ``out_dir/<stem>-<kind>.png``
     (default: beside the run file).  Figures the run has no data for (a ladder figure of a
     hydrostatic run, g(r) without an RDF analysis) are skipped, and listed with the reason."""
+    from ..io.hdf5 import read_run
+
     path = Path(path)
     out_dir = path.parent if out_dir is None else Path(out_dir)
     if out_dir.suffix.lower() in (".png", ".pdf", ".svg") and not out_dir.is_dir():
         raise ValueError(f"plot all: --out {out_dir} names a file; give a folder for the figures")
     out_dir.mkdir(parents=True, exist_ok=True)
+    data = read_run(path)  # once for all the figures
     done = []
     for kind in KINDS:
         if kind == "all":
             continue
         target = out_dir / f"{path.stem}-{kind}.png"
         try:
-            done.append(plot_file(path, target, kind))
+            done.append(_draw(data, path, target, kind))
         except (ValueError, KeyError) as exc:  # no data for this figure in the run
             done.append({"out": None, "kind": kind, "skipped": str(exc)})
     return done
@@ -199,11 +206,12 @@ def plot_sweep(folder: str | Path, x: str = "grains.0.shape.s",
     import csv
 
     folder = Path(folder)
-    rows = list(csv.DictReader(open(folder / "summary.csv")))
+    with open(folder / "summary.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
     if not rows:
         raise ValueError(f"{folder}: empty summary.csv")
     if keep is not None:
-        rows = [r for r in rows if keep(r)] or rows[:0]
+        rows = [r for r in rows if keep(r)]
         if not rows:
             raise ValueError(f"{folder}: keep() left no rows")
     for key in (x, *ys):

@@ -118,6 +118,14 @@ def _merged_steps(stress, moved):
     return np.array(keep, dtype=int), np.abs(np.array(inc, dtype=float))
 
 
+def _rates(stress, measure, moved):
+    """The steps that moved and their rearrangement per unit stress step."""
+    keep, ds = _merged_steps(stress, moved)
+    m = np.asarray(measure, dtype=float)[keep]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return keep, np.where(ds > 0, m / ds, np.nan)
+
+
 def detect_yield(stress, measure, factor, moved=None, min_steps=3):
     """First step whose rearrangement per unit stress step exceeds ``factor`` × the median
     over the whole path (a plastic jump: an elastic step moves the grains in proportion to
@@ -145,10 +153,7 @@ def detect_yield(stress, measure, factor, moved=None, min_steps=3):
     int or None
         0-based index of the step.
     """
-    keep, ds = _merged_steps(stress, moved)
-    m = np.asarray(measure, dtype=float)[keep]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        rate = np.where(ds > 0, m / ds, np.nan)
+    keep, rate = _rates(stress, measure, moved)
     ok = np.isfinite(rate)
     if ok.sum() < min_steps:
         return None
@@ -163,10 +168,7 @@ def largest_rearrangement(stress, measure, moved=None, min_steps=3):
     """The step whose rearrangement per unit stress step is largest, and that rate over the
     path's median (a macroscopic reorganization stands out as the largest event, while the
     first one above the threshold may be a small precursor); ``(None, nan)`` without a verdict."""
-    keep, ds = _merged_steps(stress, moved)
-    m = np.asarray(measure, dtype=float)[keep]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        rate = np.where(ds > 0, m / ds, np.nan)
+    keep, rate = _rates(stress, measure, moved)
     ok = np.isfinite(rate)
     if ok.sum() < min_steps or not np.median(rate[ok]) > 0:
         return None, float("nan")
@@ -180,18 +182,22 @@ def shear_events(data: dict) -> dict:
     :func:`granular.io.hdf5.read_run` returns it; older files keep comparable figures)."""
     import json
 
-    stages = [data["stages"][str(k)] for k in range(1, len(data.get("stages", {})))]
-    n = min(len(data["shear_stress"]), len(stages))
+    stages = [data["stages"][str(k)] for k in range(len(data.get("stages", {})))]
+    n = min(len(data["shear_stress"]), len(stages) - 1)
     spec = json.loads(data["spec"]) if isinstance(data.get("spec"), str) else data.get("spec", {})
     proto = spec.get("protocol", {})
     n_load = min(n, int(proto.get("steps", n))) if proto.get("kind") == "shear-ramp" else n
-    measure = [s.get("nonaffine_rms", np.nan) for s in stages[:n]]
-    p = float(data.get("stages", {}).get("0", {}).get("pressure_ext", data["pressure_ext"]))  # the jam's
-    return _events(p, np.asarray(data["shear_stress"], dtype=float)[:n],
-                   np.asarray(data["shear_strain"], dtype=float)[:n],
-                   np.asarray(data["volumetric_strain"], dtype=float)[:n], np.asarray(measure, dtype=float),
-                   np.array([int(s.get("iterations", 1)) > 0 for s in stages[:n]]),
-                   float(proto.get("yield_factor", 5.0)), n_load)
+    return _events_of_stages(stages[:n + 1], np.asarray(data["shear_stress"], dtype=float)[:n],
+                             np.asarray(data["shear_strain"], dtype=float)[:n],
+                             np.asarray(data["volumetric_strain"], dtype=float)[:n],
+                             float(proto.get("yield_factor", 5.0)), n_load)
+
+
+def _events_of_stages(stages, dtau, eps, vol, factor, n_load) -> dict:
+    """:func:`_events` of a shear path from its stage summaries (stage 0: the jam)."""
+    measure = np.array([s.get("nonaffine_rms", np.nan) for s in stages[1:]], dtype=float)
+    active = np.array([int(s.get("iterations", 1)) > 0 for s in stages[1:]], dtype=bool)
+    return _events(float(stages[0]["pressure_ext"]), dtau, eps, vol, measure, active, factor, n_load)
 
 
 def _events(pressure, dtau, eps, vol, measure, active, factor, n_load) -> dict:
@@ -368,11 +374,9 @@ def _shear_summary(proto, results):
         return {"shear_steps": 0}
     eps, vol = strain_path(results, proto.params.component)
     dtau = np.array(proto._dtau[1:len(results)])
-    moved = np.array([r.get("nonaffine_rms", np.nan) for r in results[1:]], dtype=float)
-    active = np.array([int(r.get("iterations", 1)) > 0 for r in results[1:]], dtype=bool)
     n_load = len(dtau) if not isinstance(proto, ShearRamp) else min(len(dtau), proto.params.steps)
     out = {"shear_steps": int(len(eps)), "shear_stress": dtau.tolist(), "shear_strain": eps.tolist(),
-           "volumetric_strain": vol.tolist(), "nonaffine_rms": moved.tolist()}
-    out.update(_events(results[0]["pressure_ext"], dtau, eps, vol, moved, active,
-                       proto.params.yield_factor, n_load))
+           "volumetric_strain": vol.tolist(),
+           "nonaffine_rms": [r.get("nonaffine_rms", np.nan) for r in results[1:]]}
+    out.update(_events_of_stages(results, dtau, eps, vol, proto.params.yield_factor, n_load))
     return out

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import sys
 import types
-from importlib import import_module
+from .._lazy import lazy_attributes
 
 _LAZY = {name: "granular.sweep.spec" for name in ("SweepSpec", "Point", "load_sweep", "expand", "point_name")}
 
@@ -49,14 +49,7 @@ def summary_table(spec, out, write: bool = True):
 __all__ = ["sweep", "plan", "summary_table", "SweepSpec", "Point", "load_sweep", "expand", "point_name"]
 
 
-def __getattr__(name):
-    if name in _LAZY:
-        return getattr(import_module(_LAZY[name]), name)
-    raise AttributeError(f"module 'granular.sweep' has no attribute {name!r}")
-
-
-def __dir__():
-    return sorted(list(globals()) + list(_LAZY))
+__getattr__, __dir__ = lazy_attributes(__name__, _LAZY)
 
 
 class _CallableModule(types.ModuleType):

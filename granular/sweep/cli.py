@@ -41,11 +41,9 @@ def register(sub) -> None:
 
 
 def _clean(v):
-    if isinstance(v, float) and not math.isfinite(v):
-        return None
-    if hasattr(v, "item") and not isinstance(v, (list, dict, str)):
-        return _clean(v.item())
-    return v
+    from ..cli import _clean as clean  # one JSON-safe conversion for every command
+
+    return clean(v)
 
 
 def _records(table) -> list[dict]:

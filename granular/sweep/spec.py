@@ -233,11 +233,9 @@ def _resolve_base(sweep: SweepSpec, source: str, root: Path | None) -> dict:
     if not path.is_absolute() and root is not None:
         path = root / path
     try:
-        data = json.loads(path.read_text())
-    except OSError as exc:
-        raise SpecError(f"{source}: base: cannot read {path}: {exc.strerror}") from None
-    except json.JSONDecodeError as exc:
-        raise SpecError(f"{source}: base: {path} is not valid JSON: {exc}") from None
+        data = read_json(path)
+    except SpecError as exc:
+        raise SpecError(f"{source}: base: {exc}") from None
     if not isinstance(data, dict):
         raise SpecError(f"{source}: base: {path} does not hold a JSON object")
     return data
