@@ -4,12 +4,166 @@ A plugin is behaviour; its parameters are data, held in a pydantic model
 declared by the class (``Params``, ``extra="forbid"``).  ``to_spec()`` writes
 the plugin back as the dictionary a run spec holds, so objects → spec → objects
 round-trips.
+
+A parameter that is itself a plugin entry (a shear protocol's ``shear_cell``)
+is declared with :func:`PluginField`, the same type the run spec uses for its
+own plugin fields, so that it is validated (and its defaults filled) when the
+spec is, not when the object is first used.
 """
 from __future__ import annotations
 
-from typing import Any, ClassVar
+import typing
+from dataclasses import dataclass
+from typing import Annotated, Any, ClassVar
 
-from pydantic import BaseModel, ConfigDict
+from pydantic import AfterValidator, BaseModel, ConfigDict, ValidationError
+from pydantic.json_schema import WithJsonSchema
+
+from . import registry
+
+#: JSON Schema keyword marking a plugin entry (``granular.spec.run_spec_schema`` turns every
+#: node carrying it into a reference to the role's entry definition).
+SCHEMA_ROLE_KEY = "x-granular-role"
+
+
+@dataclass(frozen=True)
+class PluginRole:
+    """Marker in the metadata of a :func:`PluginField` type: the role of its entries."""
+
+    role: str
+
+
+def _error_text(exc: ValidationError, kind: str) -> str:
+    parts = []
+    for e in exc.errors():
+        msg = e["msg"]
+        if msg.startswith("Value error, "):
+            msg = msg[len("Value error, "):]
+        parts.append(f"{'.'.join(str(p) for p in e['loc']) or kind}: {msg}")
+    return "; ".join(parts)
+
+
+def validate_entry(role: str, value: Any) -> dict:
+    """Validate one plugin entry ``{"kind": name, **params}`` of ``role``.
+
+    Parameters
+    ----------
+    role : str
+        A registry role (``"cells"``, ...).
+    value : Any
+        The entry as found in a spec.
+
+    Returns
+    -------
+    dict
+        The normalized entry: ``{"kind": name, **params}`` with every default
+        filled in and nested plugin entries normalized too (JSON-safe values).
+
+    Raises
+    ------
+    ValueError
+        Not an object, no ``kind``, an unknown or broken plugin, or parameters
+        the plugin's ``Params`` refuses; the message names the field.
+    """
+    r = registry.role(role)
+    if not isinstance(value, dict):
+        raise ValueError(f"expected an object with a 'kind' naming {registry.article(r.singular)}")
+    value = dict(value)
+    kind = value.pop("kind", None)
+    if not isinstance(kind, str):
+        raise ValueError(f"needs a 'kind'; available: {', '.join(registry.available(role))}")
+    try:
+        cls = registry.load(role, kind)
+    except registry.RegistryError as exc:
+        raise ValueError(str(exc)) from None
+    try:
+        params = cls.Params(**value)
+    except ValidationError as exc:
+        raise ValueError(f"{kind}: {_error_text(exc, kind)}") from None
+    return {"kind": kind, **params.model_dump(mode="json")}
+
+
+def PluginField(role: str) -> Any:
+    """Type of a field holding one plugin entry of ``role``: ``{"kind": name, **params}``.
+
+    Usable in any pydantic model, a plugin's ``Params`` included::
+
+        class ShearParams(Parameters):
+            shear_cell: PluginField("cells") = Field(default_factory=lambda: {"kind": "variable"},
+                                                     validate_default=True)
+
+    The value is validated against the named plugin's own parameter model and
+    stored normalized (a ``dict``, every default filled); its JSON Schema is
+    the role's entry definition (``#/$defs/CellEntry`` in ``granular schema``).
+    Give a default factory ``validate_default=True`` so that the default is
+    normalized as well (otherwise a spec does not round-trip).
+
+    Parameters
+    ----------
+    role : str
+        A role of :data:`granular.registry.ROLES`; checked here.
+    """
+    r = registry.role(role)
+    schema = {"type": "object", "required": ["kind"],
+              "properties": {"kind": {"type": "string", "description": f"A registered {r.singular}."}},
+              SCHEMA_ROLE_KEY: r.name}
+    return Annotated[dict[str, Any], AfterValidator(lambda v, _role=r.name: validate_entry(_role, v)),
+                     WithJsonSchema(schema), PluginRole(r.name)]
+
+
+def _roles_in(annotation: Any) -> tuple[str | None, bool]:
+    """(role, many) of an annotation built from :func:`PluginField` (``X``, ``X | None``,
+    ``list[X]``); (None, False) for any other annotation."""
+    if typing.get_origin(annotation) is Annotated:
+        for m in getattr(annotation, "__metadata__", ()):
+            if isinstance(m, PluginRole):
+                return m.role, False
+        return _roles_in(typing.get_args(annotation)[0])
+    origin = typing.get_origin(annotation)
+    many = origin in (list, tuple)
+    for arg in typing.get_args(annotation):
+        found, inner_many = _roles_in(arg)
+        if found is not None:
+            return found, many or inner_many
+    return None, False
+
+
+def plugin_fields(model: type[BaseModel]) -> dict[str, tuple[str, bool]]:
+    """Fields of ``model`` declared with :func:`PluginField`: name → (role, is a list)."""
+    out = {}
+    for name, info in model.model_fields.items():
+        role = next((m.role for m in info.metadata if isinstance(m, PluginRole)), None)
+        many = False
+        if role is None:
+            role, many = _roles_in(info.annotation)
+        if role is not None:
+            out[name] = (role, many)
+    return out
+
+
+def nested_entries(role: str, entry: dict) -> list[tuple[str, dict]]:
+    """The plugin entries inside a validated entry's parameters, depth first.
+
+    Parameters
+    ----------
+    role : str
+        Role of ``entry``.
+    entry : dict
+        A normalized entry (the output of :func:`validate_entry`).
+
+    Returns
+    -------
+    list of (role, entry)
+        Each nested entry (and the entries nested in it), not ``entry`` itself.
+    """
+    cls = registry.load(role, entry["kind"])
+    out: list[tuple[str, dict]] = []
+    for name, (sub_role, many) in plugin_fields(cls.Params).items():
+        value = entry.get(name)
+        for item in (value or []) if many else ([] if value is None else [value]):
+            out.append((sub_role, item))
+            out.extend(nested_entries(sub_role, item))
+    return out
 
 
 class Parameters(BaseModel):

@@ -20,42 +20,22 @@ import json
 from pathlib import Path
 from typing import Annotated, Any, Literal, Union
 
-from pydantic import (AfterValidator, BaseModel, ConfigDict, Field, ValidationError,
-                      field_validator, model_validator)
+from pydantic import (BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, field_validator,
+                      model_validator)
 
 from . import registry
+from ._plugin import SCHEMA_ROLE_KEY, PluginField, nested_entries, plugin_fields, validate_entry
+
+__all__ = ["RunSpec", "SpecError", "PluginField", "read_json", "format_errors", "run_spec_schema",
+           "ShapeEntry", "PotentialEntry", "CellEntry", "OptimizerEntry", "ProtocolEntry",
+           "BroadPhaseEntry", "AnalysisEntry"]
 
 
 class Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False, validate_default=True)
 
 
-def _validate_plugin(role: str):
-    def check(value: Any) -> dict:
-        if not isinstance(value, dict):
-            raise ValueError(f"expected an object with a 'kind' naming a {role[:-1]}")
-        value = dict(value)
-        kind = value.pop("kind", None)
-        if not isinstance(kind, str):
-            raise ValueError(f"needs a 'kind'; available: {', '.join(registry.available(role))}")
-        try:
-            cls = registry.load(role, kind)
-        except registry.RegistryError as exc:
-            raise ValueError(str(exc)) from None
-        try:
-            params = cls.Params(**value)
-        except ValidationError as exc:
-            msgs = "; ".join(f"{'.'.join(str(p) for p in e['loc']) or kind}: {e['msg']}" for e in exc.errors())
-            raise ValueError(f"{kind}: {msgs}") from None
-        return {"kind": kind, **params.model_dump(mode="json")}
-    return AfterValidator(check)
-
-
-def PluginField(role: str):
-    """Type of a spec field holding one plugin entry of ``role``."""
-    return Annotated[dict[str, Any], _validate_plugin(role)]
-
-
+# One entry type per role of registry.ROLES (the JSON Schema names them by Role.entry_type).
 ShapeEntry = PluginField("shapes")
 PotentialEntry = PluginField("potentials")
 CellEntry = PluginField("cells")
@@ -63,6 +43,36 @@ OptimizerEntry = PluginField("optimizers")
 ProtocolEntry = PluginField("protocols")
 BroadPhaseEntry = PluginField("broadphases")
 AnalysisEntry = PluginField("analyses")
+
+
+class _Built:
+    """Objects built from a validated spec while validating it (its shapes), handed to
+    whoever builds the run so that each is constructed once.
+
+    Not part of the spec's value: every ``_Built`` compares equal, copies of a spec
+    share it (the objects are immutable), and it is not pickled (rebuilt on demand).
+    ``key`` is the JSON of the shape entries the shapes were built from.
+    """
+
+    __slots__ = ("key", "shapes")
+
+    def __init__(self, key: str | None = None, shapes: tuple = ()) -> None:
+        self.key = key
+        self.shapes = shapes
+
+    def __eq__(self, other) -> bool:
+        return isinstance(other, _Built)
+
+    __hash__ = None
+
+    def __copy__(self):
+        return self
+
+    def __deepcopy__(self, memo):
+        return self
+
+    def __reduce__(self):
+        return (_Built, ())
 
 
 class GrainSpec(Strict):
@@ -163,18 +173,63 @@ class RunSpec(Strict):
     output: OutputSpec = Field(default_factory=OutputSpec)
     analyses: list[AnalysisEntry] = Field(default_factory=list)
 
+    _built: _Built = PrivateAttr(default_factory=_Built)
+
     @model_validator(mode="after")
     def _compatible(self):
-        shapes = [registry.create("shapes", g.shape) for g in self.grains]
+        shapes = self.shapes
         if self.potential is None:
             kind = "harmonic" if all(not s.has_orientation for s in shapes) else "overlap-volume"
-            self.potential = _validate_plugin("potentials").func({"kind": kind})
+            self.potential = validate_entry("potentials", {"kind": kind})
         pot = registry.create("potentials", self.potential)
         bad = [s.kind for s in shapes if not pot.supports(s)]
         if bad:
             raise ValueError(f"potential: {self.potential['kind']!r} cannot act between grains of "
                              f"kind {sorted(set(bad))}")
         return self
+
+    @property
+    def shapes(self) -> list:
+        """One shape object per species (``grains[k].shape``), built once.
+
+        The shapes are built while the spec is validated and the same
+        (immutable) objects are returned on every call, so a run, an analysis
+        or an export that takes them from here constructs each shape (its
+        convex hull) only once.  They are rebuilt only if ``grains`` was
+        changed after validation.
+
+        Returns
+        -------
+        list of Shape
+            A new list, length ``len(grains)``, of the shared shape objects.
+        """
+        key = json.dumps([g.shape for g in self.grains], sort_keys=True)
+        built = self._built
+        if built.key != key:
+            built = _Built(key, tuple(registry.create("shapes", g.shape) for g in self.grains))
+            self._built = built         # a new object: copies sharing the old one keep theirs
+        return list(built.shapes)
+
+    def plugin_entries(self) -> list[tuple[str, dict]]:
+        """Every plugin entry of the spec, nested ones included (a shear protocol's
+        ``shear_cell``), as ``(role, entry)`` pairs in the order of
+        :data:`granular.registry.ROLES` (nested entries after their parent).
+
+        This is what a run uses, for provenance: ``registry.info(role, entry["kind"])``.
+        """
+        out: list[tuple[str, dict]] = []
+        for r in registry.ROLES:
+            for entry in self._entries_of(r):
+                out.append((r.name, entry))
+                out.extend(nested_entries(r.name, entry))
+        return out
+
+    def _entries_of(self, r: "registry.Role") -> list[dict]:
+        if r.field == "grains[].shape":
+            return [g.shape for g in self.grains]
+        name, many = r.field.removesuffix("[]"), r.field.endswith("[]")
+        value = getattr(self, name)
+        return list(value) if many else ([] if value is None else [value])
 
     @property
     def n_grains(self) -> int:
@@ -227,17 +282,21 @@ def format_errors(exc: ValidationError, source: str) -> str:
 
 
 def run_spec_schema() -> dict:
-    """JSON Schema of a run spec, with every registered plugin's parameters."""
+    """JSON Schema of a run spec, with every registered plugin's parameters.
+
+    Each role of :data:`granular.registry.ROLES` has a definition
+    ``#/$defs/<Role.entry_type>`` (``CellEntry``, ...): one option per
+    registered plugin.  Every plugin field - the spec's own and those nested in
+    a plugin's parameters, such as a shear protocol's ``shear_cell`` - refers
+    to it.
+    """
     schema = RunSpec.model_json_schema()
     defs = schema.setdefault("$defs", {})
-    roles = {"shapes": "ShapeEntry", "potentials": "PotentialEntry", "cells": "CellEntry",
-             "optimizers": "OptimizerEntry", "protocols": "ProtocolEntry",
-             "broadphases": "BroadPhaseEntry", "analyses": "AnalysisEntry"}
-    for role, name in roles.items():
+    for r in registry.ROLES:
         options = []
-        for kind in registry.available(role):
+        for kind in registry.available(r.name):
             try:
-                cls = registry.load(role, kind)
+                cls = registry.load(r.name, kind)
             except registry.RegistryError:
                 continue
             sub = cls.Params.model_json_schema()
@@ -245,26 +304,38 @@ def run_spec_schema() -> dict:
             sub["properties"] = {"kind": {"const": kind}, **sub["properties"]}
             sub["required"] = ["kind", *sub.get("required", [])]
             sub["additionalProperties"] = False
-            sub["title"] = f"{role[:-1]} {kind}"
+            sub["title"] = f"{r.singular} {kind}"
             for k, v in sub.pop("$defs", {}).items():
                 defs[k] = v
             options.append(sub)
-        defs[name] = {"oneOf": options, "title": name}
+        defs[r.entry_type] = {"oneOf": options, "title": r.entry_type}
     _replace_plugin_refs(schema)
     return schema
 
 
-def _replace_plugin_refs(schema: dict) -> None:
-    props = schema["properties"]
-    for field, name in [("potential", "PotentialEntry"), ("cell", "CellEntry"), ("optimizer", "OptimizerEntry"),
-                        ("protocol", "ProtocolEntry"), ("broad_phase", "BroadPhaseEntry")]:
-        default = props[field].get("default")
-        desc = props[field].get("description")
-        props[field] = {"$ref": f"#/$defs/{name}"}
-        if default is not None:
-            props[field]["default"] = default
-        if desc:
-            props[field]["description"] = desc
-    props["analyses"] = {"type": "array", "items": {"$ref": "#/$defs/AnalysisEntry"}, "default": []}
-    gs = schema["$defs"]["GrainSpec"]["properties"]
-    gs["shape"] = {"$ref": "#/$defs/ShapeEntry"}
+def _replace_plugin_refs(node: Any) -> Any:
+    """Replace, in place, every schema node marked as a plugin entry (by :func:`PluginField`)
+    with a reference to its role's definition, keeping the field's description and default;
+    an optional entry (``X | None`` with default None) becomes the reference alone."""
+    if isinstance(node, list):
+        return [_replace_plugin_refs(v) for v in node]
+    if not isinstance(node, dict):
+        return node
+    if SCHEMA_ROLE_KEY in node:
+        ref = {"$ref": f"#/$defs/{registry.role(node[SCHEMA_ROLE_KEY]).entry_type}"}
+        for k in ("description", "default"):
+            if k in node:
+                ref[k] = node[k]
+        return ref
+    for k, v in list(node.items()):
+        node[k] = _replace_plugin_refs(v)
+    options = node.get("anyOf")
+    if (isinstance(options, list) and len(options) == 2 and {"type": "null"} in options
+            and node.get("default", ...) is None):
+        (ref,) = [o for o in options if o != {"type": "null"}]
+        if set(ref) == {"$ref"}:
+            del node["anyOf"]
+            node.update(ref)
+            node.pop("default")
+    node.pop("title", None) if "$ref" in node else None
+    return node

@@ -23,7 +23,9 @@ A subclass that overrides ``_raw_vertices`` and declares no ``Params`` gets
 :class:`SolidParams` (a single ``volume`` parameter) automatically; register it
 under the ``granular.shapes`` entry-point group to make it available by name
 (the registry sets ``kind`` to the entry-point name; a subclass never inherits
-its parent's ``kind``).
+its parent's ``kind``).  A subclass with its own ``Params`` is scaled to unit
+volume unless that model declares a ``volume`` field (whose value is then used;
+``None`` keeps the size of the raw vertices).
 """
 from __future__ import annotations
 
@@ -41,7 +43,9 @@ __all__ = ["ConvexPolyhedron", "PolyhedronParams", "SolidParams", "mass_properti
 class PolyhedronParams(Parameters):
     """Parameters of a general convex polyhedron."""
 
-    vertices: list[list[float]] = Field(
+    # Tuples, not lists: a shape's parameters cannot be changed after it is built (a spec's
+    # shapes are shared by everything that runs it); JSON dumps them as arrays all the same.
+    vertices: tuple[tuple[float, ...], ...] = Field(
         ..., description="Points (N, 3), N >= 4, in length units; the grain is their convex hull "
                          "(interior points are dropped).")
     volume: float | None = Field(
@@ -50,7 +54,7 @@ class PolyhedronParams(Parameters):
 
     @field_validator("vertices")
     @classmethod
-    def _check_vertices(cls, value: list[list[float]]) -> list[list[float]]:
+    def _check_vertices(cls, value: tuple[tuple[float, ...], ...]) -> tuple[tuple[float, ...], ...]:
         if len(value) < 4:
             raise ValueError(f"a convex polyhedron needs at least 4 vertices, got {len(value)}")
         for i, point in enumerate(value):
@@ -346,9 +350,20 @@ class ConvexPolyhedron(Shape):
         super().__init__(params, **kwargs)
         raw = type(self)._raw_vertices(self.params)
         try:
-            self._build(np.asarray(raw, dtype=np.float64), getattr(self.params, "volume", None))
+            self._build(np.asarray(raw, dtype=np.float64), self._target_volume())
         except ValueError as exc:
             raise ValueError(f"{self._source()}: {exc}") from None
+
+    def _target_volume(self) -> float | None:
+        """Volume to scale the grain to, length units cubed; ``None`` keeps the raw size.
+
+        Unit volume unless the parameters say otherwise: a parameter model with a
+        ``volume`` field gives its value (``None`` there means "keep the size of the
+        vertices"); a model without one (a subclass's own ``Params``) means 1.
+        """
+        if "volume" in type(self.params).model_fields:
+            return self.params.volume
+        return 1.0
 
     def _build(self, raw: np.ndarray, target_volume: float | None) -> None:
         verts, faces = _hull_faces(raw, self.tolerance)
