@@ -9,13 +9,13 @@ the gradient, so round-off in the value cannot stall it.
 """
 from __future__ import annotations
 
-from typing import Callable
+from dataclasses import dataclass
 
 import numpy as np
 from pydantic import Field, model_validator
 
-from .base import IterationInfo, OptimizeResult, Optimizer, OptimizerParams, Problem
-from .lbfgs import _evaluate, _preconditioner
+from .base import (Optimizer, OptimizerParams, Point, Problem, StepOutcome, evaluate,
+                   preconditioner)
 
 
 class FIREParams(OptimizerParams):
@@ -50,6 +50,22 @@ class FIREParams(OptimizerParams):
         if not self.dt_min <= self.dt <= self.dt_max:
             raise ValueError(f"need dt_min ≤ dt ≤ dt_max, got {self.dt_min}, {self.dt}, {self.dt_max}")
         return self
+
+
+@dataclass
+class _State:
+    """Per-run state of :class:`FIRE` (what a snapshot holds)."""
+
+    v: np.ndarray
+    Minv: np.ndarray
+    scale: float
+    dt: float
+    alpha: float
+    n_pos: int = 0
+    n_neg: int = 0
+    nonfinite: int = 0
+    since_D: int = 0
+    steps: int = 0  # FIRE steps, rejected ones included (for the initial delay)
 
 
 class FIRE(Optimizer):
@@ -90,147 +106,114 @@ class FIRE(Optimizer):
 
     Params = FIREParams
 
-    def minimize(self, problem: Problem, x0: np.ndarray,
-                 callback: Callable[[IterationInfo], bool | None] | None = None,
-                 max_iterations: int | None = None, resume: dict | None = None) -> OptimizeResult:
+    def _masses(self, problem: Problem, point: Point, probe: bool) -> tuple[float, np.ndarray]:
+        """Scale ``c`` and the preconditioner ``D`` at the start (the probe when ``probe``)."""
         p = self.params
-        maxit = p.max_iterations if max_iterations is None else int(max_iterations)
-        x = np.array(x0, dtype=np.float64, copy=True)
-        if x.ndim != 1:
-            raise ValueError(f"x0 must be a flat vector, got shape {x.shape}")
-        f, g, finite = _evaluate(problem, x)
-        nev = 1
-        if not finite:
-            return OptimizeResult(x, f, g, 0, nev, False, "non-finite value or gradient at x0")
-        chk = problem.check(x)
-        if chk.converged and resume is None:
-            return OptimizeResult(x, f, g, 0, nev, True, "converged at x0", chk)
-
-        D = _preconditioner(problem, x, p.precondition)
+        D = preconditioner(problem, point.x, p.precondition)
         scale = 1.0 / float(D.max())
-        if p.auto_scale and resume is None:
-            kappa, k = self._probe(problem, x, g, D)
-            nev += k
+        if p.auto_scale and probe:
+            kappa, k = self._probe(problem, point.x, point.gradient, D)
+            point.evaluations += k
             if kappa > 0.0:
                 scale = 1.0 / kappa
             # the problem's check wants the latest evaluation at the current point
-            f, g, _ = _evaluate(problem, x)
-            nev += 1
-        Minv = scale * D
+            point.value, point.gradient, _ = point.evaluate(problem, point.x)
+        return scale, D
 
-        v = np.zeros_like(x)
-        dt, alpha = p.dt, p.alpha0
-        n_pos = n_neg = 0
-        nonfinite = 0
-        since_D = 0
-        it = 0
-        steps = 0  # FIRE steps, rejected ones included (for the initial delay)
-        message = "maximum number of iterations reached"
-        if resume is not None:
-            if resume["v"].shape != x.shape:
-                raise ValueError("resume state does not match this problem")
-            v = np.array(resume["v"], dtype=np.float64)
-            Minv = np.array(resume["Minv"], dtype=np.float64)
-            scale = float(resume["scale"])
-            dt, alpha = float(resume["dt"]), float(resume["alpha"])
-            n_pos, n_neg, nonfinite = int(resume["n_pos"]), int(resume["n_neg"]), int(resume["nonfinite"])
-            since_D, it, steps, nev = (int(resume["since_D"]), int(resume["iteration"]),
-                                       int(resume["steps"]), int(resume["evaluations"]))
+    def start(self, problem: Problem, point: Point) -> _State:
+        p = self.params
+        scale, D = self._masses(problem, point, probe=True)
+        return _State(np.zeros_like(point.x), scale * D, scale, p.dt, p.alpha0)
 
-        def snapshot() -> dict:
-            return {"v": v.copy(), "Minv": Minv.copy(), "scale": scale, "dt": dt, "alpha": alpha,
-                    "n_pos": n_pos, "n_neg": n_neg, "nonfinite": nonfinite, "since_D": since_D,
-                    "iteration": it, "steps": steps, "evaluations": nev}
+    def restore(self, problem: Problem, point: Point, snapshot: dict) -> _State:
+        self._masses(problem, point, probe=False)  # as a fresh start does, without the probe
+        if snapshot["v"].shape != point.x.shape:
+            raise ValueError("resume state does not match this problem")
+        return _State(np.array(snapshot["v"], dtype=np.float64),
+                      np.array(snapshot["Minv"], dtype=np.float64), float(snapshot["scale"]),
+                      float(snapshot["dt"]), float(snapshot["alpha"]), int(snapshot["n_pos"]),
+                      int(snapshot["n_neg"]), int(snapshot["nonfinite"]), int(snapshot["since_D"]),
+                      int(snapshot["steps"]))
 
-        while it < maxit:
-            steps += 1
-            F = -g
-            P = float(F @ v)
-            back = None
-            if P > 0.0:
-                n_pos += 1
-                n_neg = 0
-                if n_pos > p.n_delay:
-                    dt = min(dt * p.f_inc, p.dt_max)
-                    alpha *= p.f_alpha
-            else:
-                n_pos = 0
-                n_neg += 1
-                if n_neg > p.n_negative_max:
-                    message = f"{p.n_negative_max} consecutive steps with P ≤ 0"
-                    break
-                if not (p.initial_delay and steps < p.n_delay):
-                    if dt * p.f_dec >= p.dt_min:
-                        dt *= p.f_dec
-                    alpha = p.alpha0
-                if p.half_step_back and np.any(v):
-                    back = -0.5 * dt * v
-                v = np.zeros_like(x)
+    def snapshot(self, st: _State) -> dict:
+        return {"v": st.v.copy(), "Minv": st.Minv.copy(), "scale": st.scale, "dt": st.dt,
+                "alpha": st.alpha, "n_pos": st.n_pos, "n_neg": st.n_neg,
+                "nonfinite": st.nonfinite, "since_D": st.since_D, "steps": st.steps}
 
-            if since_D >= p.precondition_every:
-                Minv = scale * _preconditioner(problem, x, p.precondition)
-                since_D = 0
-            MF = Minv * F
-            v += dt * MF
-            fnorm = float(np.sqrt(F @ MF))             # |M^{-1/2} F|
-            if fnorm > 0.0 and alpha > 0.0:
-                vnorm = float(np.sqrt(v @ (v / Minv)))  # |M^{1/2} v|
-                v = (1.0 - alpha) * v + (alpha * vnorm / fnorm) * MF
-            dx = dt * v
-            if back is not None:
-                dx += back
-            amax = float(problem.max_step(x, dx))
-            if not amax >= 1.0:
-                if not amax > 0.0:  # zero or NaN
-                    message = f"problem.max_step returned {amax}: no admissible step"
-                    break
-                dx *= amax
-                v *= amax
-            xn = x + dx
-            fn, gn, finite = _evaluate(problem, xn)
-            nev += 1
-            if not finite:
-                nonfinite += 1
-                if nonfinite >= p.max_nonfinite:
-                    message = f"{nonfinite} consecutive non-finite trial points"
-                    break
-                v = np.zeros_like(x)
-                dt *= p.f_dec
-                alpha = p.alpha0
-                n_pos = 0
-                continue
-            if nonfinite:
-                nonfinite = 0
-            x, f, g = xn, fn, gn
-            it += 1
-            since_D += 1
+    def reset(self, problem: Problem, point: Point, st: _State) -> None:
+        st.v = np.zeros_like(point.x)
+        st.since_D = self.params.precondition_every
 
-            xr = problem.rebase(x)
-            if xr is not None:
-                x = np.array(xr, dtype=np.float64, copy=True)
-                f, g, finite = _evaluate(problem, x)
-                nev += 1
-                v = np.zeros_like(x)
-                since_D = p.precondition_every
-                if not finite:
-                    chk = problem.check(x)
-                    message = "non-finite value or gradient after problem.rebase"
-                    break
-            chk = problem.check(x)
-            stop = False
-            if callback is not None:
-                stop = bool(callback(IterationInfo(it, nev, x.copy(), f, g.copy(), chk, snapshot)))
-            if chk.converged:
-                return OptimizeResult(x, f, g, it, nev, True, "converged", chk)
-            if stop:
-                message = "stopped by callback"
-                break
-        if nonfinite:
-            # the last evaluation was a rejected trial: leave the problem at x
-            f, g, _ = _evaluate(problem, x)
-            nev += 1
-            chk = problem.check(x)
-        return OptimizeResult(x, f, g, it, nev, bool(chk.converged), message, chk)
+    def finish(self, problem: Problem, point: Point, st: _State) -> bool:
+        if not st.nonfinite:
+            return False
+        # the last evaluation was a rejected trial: leave the problem at x
+        point.value, point.gradient, _ = point.evaluate(problem, point.x)
+        return True
+
+    def step(self, problem: Problem, point: Point, st: _State) -> StepOutcome:
+        p = self.params
+        x, g = point.x, point.gradient
+        st.steps += 1
+        F = -g
+        P = float(F @ st.v)
+        back = None
+        if P > 0.0:
+            st.n_pos += 1
+            st.n_neg = 0
+            if st.n_pos > p.n_delay:
+                st.dt = min(st.dt * p.f_inc, p.dt_max)
+                st.alpha *= p.f_alpha
+        else:
+            st.n_pos = 0
+            st.n_neg += 1
+            if st.n_neg > p.n_negative_max:
+                return StepOutcome.stop(f"{p.n_negative_max} consecutive steps with P ≤ 0")
+            if not (p.initial_delay and st.steps < p.n_delay):
+                if st.dt * p.f_dec >= p.dt_min:
+                    st.dt *= p.f_dec
+                st.alpha = p.alpha0
+            if p.half_step_back and np.any(st.v):
+                back = -0.5 * st.dt * st.v
+            st.v = np.zeros_like(x)
+
+        if st.since_D >= p.precondition_every:
+            st.Minv = st.scale * preconditioner(problem, x, p.precondition)
+            st.since_D = 0
+        Minv, dt, alpha = st.Minv, st.dt, st.alpha
+        MF = Minv * F
+        v = st.v
+        v += dt * MF
+        fnorm = float(np.sqrt(F @ MF))             # |M^{-1/2} F|
+        if fnorm > 0.0 and alpha > 0.0:
+            vnorm = float(np.sqrt(v @ (v / Minv)))  # |M^{1/2} v|
+            v = (1.0 - alpha) * v + (alpha * vnorm / fnorm) * MF
+        dx = dt * v
+        if back is not None:
+            dx += back
+        amax = float(problem.max_step(x, dx))
+        if not amax >= 1.0:
+            if not amax > 0.0:  # zero or NaN
+                st.v = v
+                return StepOutcome.stop(f"problem.max_step returned {amax}: no admissible step")
+            dx *= amax
+            v *= amax
+        st.v = v
+        xn = x + dx
+        fn, gn, finite = point.evaluate(problem, xn)
+        if not finite:
+            st.nonfinite += 1
+            if st.nonfinite >= p.max_nonfinite:
+                return StepOutcome.stop(f"{st.nonfinite} consecutive non-finite trial points")
+            st.v = np.zeros_like(x)
+            st.dt *= p.f_dec
+            st.alpha = p.alpha0
+            st.n_pos = 0
+            return StepOutcome.retry()
+        if st.nonfinite:
+            st.nonfinite = 0
+        st.since_D += 1
+        return StepOutcome.moved(xn, fn, gn)
 
     @staticmethod
     def _probe(problem: Problem, x: np.ndarray, g: np.ndarray, D: np.ndarray) -> tuple[float, int]:
@@ -243,7 +226,7 @@ class FIRE(Optimizer):
         h = min(h, 0.5 * float(problem.max_step(x, d)))
         if not h > 0.0:
             return 0.0, 0
-        _, g1, finite = _evaluate(problem, x + h * d)
+        _, g1, finite = evaluate(problem, x + h * d)
         if not finite:
             return 0.0, 1
         kappa = float(d @ (g1 - g)) / (h * float(d @ (d / D)))

@@ -24,14 +24,19 @@ stored pair.
 """
 from __future__ import annotations
 
-from typing import Callable
+from dataclasses import dataclass
 
 import numpy as np
 from pydantic import Field, model_validator
 
-from .base import IterationInfo, OptimizeResult, Optimizer, OptimizerParams, Problem
+from .base import (Optimizer, OptimizerParams, Point, Problem, StepOutcome, evaluate,
+                   preconditioner)
 
 _EPS = float(np.finfo(np.float64).eps)
+
+# the names other modules imported before the loop moved to the base class
+_evaluate = evaluate
+_preconditioner = preconditioner
 
 
 class LBFGSParams(OptimizerParams):
@@ -110,23 +115,16 @@ class _Trial:
         self.alpha, self.x, self.f, self.g, self.dphi, self.finite = alpha, x, f, g, dphi, finite
 
 
-def _evaluate(problem: Problem, x: np.ndarray) -> tuple[float, np.ndarray, bool]:
-    f, g = problem.value_and_gradient(x)
-    f = float(f)
-    g = np.asarray(g, dtype=np.float64)
-    if g.shape != x.shape:
-        raise ValueError(f"gradient has shape {g.shape}, expected {x.shape}")
-    finite = bool(np.isfinite(f) and np.isfinite(g).all())
-    return f, g, finite
+@dataclass
+class _State:
+    """Per-run state of :class:`LBFGS` (what a snapshot holds)."""
 
-
-def _preconditioner(problem: Problem, x: np.ndarray, use: bool) -> np.ndarray:
-    if not use:
-        return np.ones_like(x)
-    D = np.asarray(problem.preconditioner(x), dtype=np.float64)
-    if D.shape != x.shape or not np.isfinite(D).all() or not (D > 0).all():
-        raise ValueError("problem.preconditioner(x) must be finite and positive, shape (n,)")
-    return D
+    mem: _Memory
+    gamma: float = 1.0        # scale of H0 when no pair is stored
+    alpha_scale: float = 1.0  # shrinks the first trial after a failed search
+    failures: int = 0
+    D: np.ndarray | None = None
+    since_D: int = 0
 
 
 class LBFGS(Optimizer):
@@ -157,130 +155,96 @@ class LBFGS(Optimizer):
 
     Params = LBFGSParams
 
-    def minimize(self, problem: Problem, x0: np.ndarray,
-                 callback: Callable[[IterationInfo], bool | None] | None = None,
-                 max_iterations: int | None = None, resume: dict | None = None) -> OptimizeResult:
+    def start(self, problem: Problem, point: Point) -> _State:
+        return _State(_Memory(self.params.memory, point.x.size))
+
+    def restore(self, problem: Problem, point: Point, snapshot: dict) -> _State:
         p = self.params
-        maxit = p.max_iterations if max_iterations is None else int(max_iterations)
-        x = np.array(x0, dtype=np.float64, copy=True)
-        if x.ndim != 1:
-            raise ValueError(f"x0 must be a flat vector, got shape {x.shape}")
-        n = x.size
-        f, g, finite = _evaluate(problem, x)
-        nev = 1
-        if not finite:
-            return OptimizeResult(x, f, g, 0, nev, False, "non-finite value or gradient at x0")
-        chk = problem.check(x)
-        if chk.converged and resume is None:
-            return OptimizeResult(x, f, g, 0, nev, True, "converged at x0", chk)
+        n = point.x.size
+        if int(snapshot["n"]) != n or int(snapshot["memory"]) != p.memory:
+            raise ValueError("resume state does not match this problem or memory size")
+        st = self.start(problem, point)
+        mem = st.mem
+        mem.S[:] = snapshot["S"]
+        mem.Y[:] = snapshot["Y"]
+        mem.rho[:] = snapshot["rho"]
+        mem.count, mem.head = int(snapshot["count"]), int(snapshot["head"])
+        st.gamma, st.alpha_scale = float(snapshot["gamma"]), float(snapshot["alpha_scale"])
+        st.failures = int(snapshot["failures"])
+        st.since_D = int(snapshot["since_D"])
+        st.D = np.array(snapshot["D"], dtype=np.float64) if "D" in snapshot else None
+        return st
 
-        mem = _Memory(p.memory, n)
-        gamma = 1.0          # scale of H0 when no pair is stored
-        alpha_scale = 1.0    # shrinks the first trial after a failed search
-        failures = 0
-        it = 0
-        D = None
-        since_D = 0
-        message = "maximum number of iterations reached"
-        if resume is not None:
-            if int(resume["n"]) != n or int(resume["memory"]) != p.memory:
-                raise ValueError("resume state does not match this problem or memory size")
-            mem.S[:] = resume["S"]
-            mem.Y[:] = resume["Y"]
-            mem.rho[:] = resume["rho"]
-            mem.count, mem.head = int(resume["count"]), int(resume["head"])
-            gamma, alpha_scale = float(resume["gamma"]), float(resume["alpha_scale"])
-            failures, it, nev = int(resume["failures"]), int(resume["iteration"]), int(resume["evaluations"])
-            since_D = int(resume["since_D"])
-            D = np.array(resume["D"], dtype=np.float64) if "D" in resume else None
+    def snapshot(self, st: _State) -> dict:
+        mem = st.mem
+        snap = {"n": mem.S.shape[1], "memory": self.params.memory, "S": mem.S.copy(),
+                "Y": mem.Y.copy(), "rho": mem.rho.copy(), "count": mem.count, "head": mem.head,
+                "gamma": st.gamma, "alpha_scale": st.alpha_scale, "failures": st.failures,
+                "since_D": st.since_D}
+        if st.D is not None:
+            snap["D"] = st.D.copy()
+        return snap
 
-        def snapshot() -> dict:
-            snap = {"n": n, "memory": p.memory, "S": mem.S.copy(), "Y": mem.Y.copy(),
-                    "rho": mem.rho.copy(), "count": mem.count, "head": mem.head, "gamma": gamma,
-                    "alpha_scale": alpha_scale, "failures": failures, "iteration": it,
-                    "evaluations": nev, "since_D": since_D}
-            if D is not None:
-                snap["D"] = D.copy()
-            return snap
+    def reset(self, problem: Problem, point: Point, st: _State) -> None:
+        st.mem.reset()
+        st.D = None
 
-        while it < maxit:
-            if D is None or since_D >= p.precondition_every:
-                D = _preconditioner(problem, x, p.precondition)
-                since_D = 0
-            steepest = mem.count == 0
-            if steepest:
-                d = -gamma * (D * g)
-            else:
-                d = mem.direction(g, D)
+    def step(self, problem: Problem, point: Point, st: _State) -> StepOutcome:
+        p = self.params
+        mem = st.mem
+        x, f, g = point.x, point.value, point.gradient
+        if st.D is None or st.since_D >= p.precondition_every:
+            st.D = preconditioner(problem, x, p.precondition)
+            st.since_D = 0
+        D = st.D
+        steepest = mem.count == 0
+        if steepest:
+            d = -st.gamma * (D * g)
+        else:
+            d = mem.direction(g, D)
+        dphi0 = float(g @ d)
+        if not (np.isfinite(dphi0) and dphi0 < 0.0):
+            mem.reset()
+            steepest = True
+            d = -st.gamma * (D * g)
             dphi0 = float(g @ d)
             if not (np.isfinite(dphi0) and dphi0 < 0.0):
-                mem.reset()
-                steepest = True
-                d = -gamma * (D * g)
-                dphi0 = float(g @ d)
-                if not (np.isfinite(dphi0) and dphi0 < 0.0):
-                    message = "zero gradient but the problem's check is not satisfied"
-                    break
-            amax = float(problem.max_step(x, d))
-            if not amax > 0.0:
-                message = f"problem.max_step returned {amax}: no admissible step"
-                break
-            alpha0 = min(alpha_scale, amax)
-            ok, acc, lo, last, nls = self._line_search(problem, x, f, d, dphi0, alpha0, amax)
-            nev += nls
-            if ok:
-                failures = 0
-                alpha_scale = 1.0
-            else:
-                failures += 1
-                mem.reset()
-                if failures >= p.max_failures:
-                    message = (f"line search failed {failures} times in a row (last along "
-                               f"{'steepest descent' if steepest else 'L-BFGS direction'}); "
-                               "the value or gradient may be too noisy for the requested tolerance")
-                    break
-                if lo is None:
-                    # no admissible progress: retry steepest descent with a shorter first trial
-                    alpha_scale = (alpha_scale if steepest else 1.0) * 1e-3
-                    continue
-                acc = lo
-            xn = acc.x
-            if acc is not last:
-                # the problem's check expects the latest evaluation at the accepted point
-                fn, gn, _ = _evaluate(problem, xn)
-                nev += 1
-                acc = _Trial(acc.alpha, xn, fn, gn, float(gn @ d), True)
-            s = xn - x
-            y = acc.g - g
-            sy = float(s @ y)
-            if sy > p.curvature_eps * np.linalg.norm(s) * np.linalg.norm(y):
-                mem.push(s, y, sy)
-                gamma = sy / float(y @ (D * y))
-            x, f, g = xn, acc.f, acc.g
-            it += 1
-            since_D += 1
-
-            xr = problem.rebase(x)
-            if xr is not None:
-                x = np.array(xr, dtype=np.float64, copy=True)
-                f, g, finite = _evaluate(problem, x)
-                nev += 1
-                if not finite:
-                    message = "non-finite value or gradient after problem.rebase"
-                    chk = problem.check(x)
-                    break
-                mem.reset()
-                D = None
-            chk = problem.check(x)
-            stop = False
-            if callback is not None:
-                stop = bool(callback(IterationInfo(it, nev, x.copy(), f, g.copy(), chk, snapshot)))
-            if chk.converged:
-                return OptimizeResult(x, f, g, it, nev, True, "converged", chk)
-            if stop:
-                message = "stopped by callback"
-                break
-        return OptimizeResult(x, f, g, it, nev, bool(chk.converged), message, chk)
+                return StepOutcome.stop("zero gradient but the problem's check is not satisfied")
+        amax = float(problem.max_step(x, d))
+        if not amax > 0.0:
+            return StepOutcome.stop(f"problem.max_step returned {amax}: no admissible step")
+        alpha0 = min(st.alpha_scale, amax)
+        ok, acc, lo, last, nls = self._line_search(problem, x, f, d, dphi0, alpha0, amax)
+        point.evaluations += nls
+        if ok:
+            st.failures = 0
+            st.alpha_scale = 1.0
+        else:
+            st.failures += 1
+            mem.reset()
+            if st.failures >= p.max_failures:
+                return StepOutcome.stop(
+                    f"line search failed {st.failures} times in a row (last along "
+                    f"{'steepest descent' if steepest else 'L-BFGS direction'}); "
+                    "the value or gradient may be too noisy for the requested tolerance")
+            if lo is None:
+                # no admissible progress: retry steepest descent with a shorter first trial
+                st.alpha_scale = (st.alpha_scale if steepest else 1.0) * 1e-3
+                return StepOutcome.retry()
+            acc = lo
+        xn = acc.x
+        if acc is not last:
+            # the problem's check expects the latest evaluation at the accepted point
+            fn, gn, _ = point.evaluate(problem, xn)
+            acc = _Trial(acc.alpha, xn, fn, gn, float(gn @ d), True)
+        s = xn - x
+        y = acc.g - g
+        sy = float(s @ y)
+        if sy > p.curvature_eps * np.linalg.norm(s) * np.linalg.norm(y):
+            mem.push(s, y, sy)
+            st.gamma = sy / float(y @ (D * y))
+        st.since_D += 1
+        return StepOutcome.moved(xn, acc.f, acc.g)
 
     def _line_search(self, problem: Problem, x: np.ndarray, f0: float, d: np.ndarray,
                      dphi0: float, alpha: float, amax: float):
@@ -303,7 +267,7 @@ class LBFGS(Optimizer):
             xt = x + alpha * d
             if alpha <= lo.alpha or np.array_equal(xt, lo.x) or (hi is not None and alpha >= hi.alpha):
                 break  # the step is below the resolution of x
-            ft, gt, finite = _evaluate(problem, xt)
+            ft, gt, finite = evaluate(problem, xt)
             nev += 1
             dphi = float(gt @ d) if finite else np.nan
             finite = finite and np.isfinite(dphi)

@@ -13,8 +13,8 @@ import numpy as np
 from pydantic import Field
 from scipy.optimize import minimize
 
-from .base import Check, IterationInfo, OptimizeResult, Optimizer, OptimizerParams, Problem
-from .lbfgs import _preconditioner
+from .base import (Check, IterationInfo, Loop, OptimizeResult, Optimizer, OptimizerParams, Problem,
+                   loop_in_thread, preconditioner)
 
 
 class ScipyLBFGSBParams(OptimizerParams):
@@ -51,19 +51,25 @@ class ScipyLBFGSB(Optimizer):
       ``D0``), at most ``max_restarts`` times.
     * ``iterations`` counts SciPy iterations (callback calls) over all
       restarts, ``evaluations`` every call of ``value_and_gradient``.
+    * What stays special: SciPy owns the loop, so this class overrides
+      :meth:`run_loop` instead of writing a step; :func:`loop_in_thread`
+      runs SciPy in a worker thread that alternates strictly with the
+      consumer of :meth:`iterate`.  SciPy's internal state cannot be
+      restored: a resumed run restarts from ``x0`` (``info.snapshot`` is
+      ``None``).
     """
 
     Params = ScipyLBFGSBParams
+    resumable = False
 
-    def minimize(self, problem: Problem, x0: np.ndarray,
-                 callback: Callable[[IterationInfo], bool | None] | None = None,
-                 max_iterations: int | None = None, resume: dict | None = None) -> OptimizeResult:
-        # scipy's internal state cannot be restored: a resumed run restarts from x0.
+    def run_loop(self, problem: Problem, x: np.ndarray, max_iterations: int,
+                 resume: dict | None) -> Loop:
+        return loop_in_thread(lambda callback: self._minimize(problem, x, callback, max_iterations))
+
+    def _minimize(self, problem: Problem, x: np.ndarray,
+                  callback: Callable[[IterationInfo], str | None], maxit: int) -> OptimizeResult:
+        """The whole SciPy run; ``callback(info)`` returns a stop message or ``None``."""
         p = self.params
-        maxit = p.max_iterations if max_iterations is None else int(max_iterations)
-        x = np.array(x0, dtype=np.float64, copy=True)
-        if x.ndim != 1:
-            raise ValueError(f"x0 must be a flat vector, got shape {x.shape}")
 
         st = {"nev": 0, "it": 0, "x": None, "f": None, "g": None, "why": None,
               "chk": None, "rebased": None}
@@ -85,7 +91,7 @@ class ScipyLBFGSB(Optimizer):
         restarts = 0
         message = "maximum number of iterations reached"
         while st["it"] < maxit:
-            root = np.sqrt(_preconditioner(problem, x, p.precondition))
+            root = np.sqrt(preconditioner(problem, x, p.precondition))
 
             def fun(z: np.ndarray) -> tuple[float, np.ndarray]:
                 fx, gx = evaluate(root * z)
@@ -102,14 +108,12 @@ class ScipyLBFGSB(Optimizer):
                     evaluate(st["rebased"])
                 ck = problem.check(st["x"])
                 st["chk"] = ck
-                stop = False
-                if callback is not None:
-                    stop = bool(callback(IterationInfo(st["it"], st["nev"], st["x"].copy(),
-                                                       st["f"], st["g"].copy(), ck)))
+                stop = callback(IterationInfo(st["it"], st["nev"], st["x"].copy(),
+                                              st["f"], st["g"].copy(), ck))
                 if ck.converged:
                     st["why"] = "converged"
-                elif stop:
-                    st["why"] = "stopped by callback"
+                elif stop is not None:
+                    st["why"] = stop
                 elif st["rebased"] is not None:
                     st["why"] = "rebase"
                 elif st["it"] >= maxit:
