@@ -41,8 +41,7 @@ def test_narrow_phase_pair(benchmark, shape, target):
         q += [qa, qb]
     pos = np.array(pos) + np.repeat(np.arange(n)[:, None] * 10.0, 2, axis=0) * np.array([1.0, 0, 0])
     q = np.array(q)
-    pot = OverlapVolume()
-    pot.prepare([sh], np.zeros(2 * n, dtype=np.int64))
+    pot = OverlapVolume().bind([sh], np.zeros(2 * n, dtype=np.int64))
     pi = np.arange(0, 2 * n, 2, dtype=np.int64)
     pj = pi + 1
     shift = np.zeros((n, 3))

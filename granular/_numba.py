@@ -18,7 +18,7 @@ INLINE_OPTIONS = dict(cache=True, fastmath=False, nogil=True,
                       error_model="numpy", inline="always")
 
 
-def jit(func=None, *, inline: bool = False):
+def jit(func=None, *, inline: bool = False, cache: bool = True):
     """Compile ``func`` with granular's numba options.
 
     Parameters
@@ -27,8 +27,14 @@ def jit(func=None, *, inline: bool = False):
         A function of numeric arrays and scalars.
     inline : bool
         Inline the function into its callers (for tiny geometric helpers).
+    cache : bool
+        Cache the compiled code on disk.  Pass ``False`` for a function that
+        takes a jitted function as an argument (a pair law lifted by
+        :mod:`granular.kernels.pairs`): numba cannot cache those.
     """
     opts = INLINE_OPTIONS if inline else JIT_OPTIONS
+    if not cache:
+        opts = {**opts, "cache": False}
     if func is None:
         return lambda f: numba.njit(**opts)(f)
     return numba.njit(**opts)(func)

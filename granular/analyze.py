@@ -28,10 +28,9 @@ def analyze_file(path: str | Path, names: list[str] | None = None) -> dict:
         raise ValueError(f"{path}: the stored spec lists no analyses; name some "
                          f"(available: {', '.join(registry.available('analyses'))})")
     analyses = [registry.create("analyses", e) for e in entries]
-    shapes = [registry.create("shapes", g.shape) for g in spec.grains]
+    shapes = spec.shapes                 # built once, while the spec was validated
     state = read_state(path, shapes=shapes)
-    potential = registry.create("potentials", spec.potential)
-    potential.prepare(state.shapes, state.species)
+    potential = registry.create("potentials", spec.potential).bind(state.shapes, state.species)
     # the external stress of the stage that produced the saved state (a protocol changes it)
     stage_p = float(data.get("pressure_ext", spec.stress.pressure))
     stages = data.get("stages", {})

@@ -30,6 +30,7 @@ from .kernels.cell3 import (floored_inverse_stiffness, geometry, max_displacemen
                             metric_derivative, spectral_radius_sym)
 from .kernels.rotation import compose_rotvec, rotvec_gradient
 from .optimizers.base import Check
+from .potentials.base import bound
 from .state import State
 
 
@@ -88,7 +89,10 @@ class EnthalpyProblem:
     state : State
         Starting configuration (its lattice basis is reduced and its cell made symmetric first:
         same packing, least skewed basis).
-    potential : Potential
+    potential : BoundPotential or Potential
+        The evaluator, bound once per run for ``state``'s shapes and species
+        (:meth:`~granular.potentials.base.Potential.bind`); an unbound potential
+        is bound here.  Kept as ``self.potential`` (always bound).
     broad_phase : BroadPhase
     cell : Cell
         Cell strategy; bound here to the starting metric.
@@ -113,6 +117,7 @@ class EnthalpyProblem:
         self.frame_rotation = (np.eye(3) if np.array_equal(reduced.cell, state.cell)
                                else reduced.cell @ np.linalg.inv(state.cell))
         self.state0 = state
+        potential = bound(potential, state.shapes, state.species)
         self.potential = potential
         self.cell = cell
         self.pressure = float(pressure)
@@ -121,8 +126,7 @@ class EnthalpyProblem:
         self.n = state.n_grains
         self.species = state.species
         self.shapes = state.shapes
-        potential.prepare(state.shapes, state.species)
-        radii = np.array([potential.interaction_radius(s) for s in state.shapes])[state.species]
+        radii = np.array(potential.interaction_radii)
         self.radii = radii
         self.verlet = VerletList(broad_phase, radii)
         self.oriented_index = np.flatnonzero(state.oriented)

@@ -22,8 +22,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from .kernels import clip as _clip
+from .potentials.base import Polyhedral
 
-__all__ = ["OverlapResult", "overlap", "is_polyhedron"]
+__all__ = ["OverlapResult", "overlap", "is_polyhedron", "Polyhedral"]
 
 #: Largest accepted deviation of ``|q|`` from 1; within it a quaternion is normalized.
 QUATERNION_TOLERANCE = 1e-6
@@ -54,8 +55,10 @@ class OverlapResult:
 
 
 def is_polyhedron(shape) -> bool:
-    """Whether ``shape`` carries the convex-polyhedron data the clipper needs."""
-    return all(hasattr(shape, a) for a in ("vertices", "faces", "face_normals", "face_offsets"))
+    """Whether ``shape`` is :class:`~granular.potentials.base.Polyhedral`: it declares the
+    convex-polyhedron data the clipper reads (``vertices``, ``faces``, ``face_normals``,
+    ``face_offsets``)."""
+    return isinstance(shape, Polyhedral)
 
 
 def packed(shape) -> dict:

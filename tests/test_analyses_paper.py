@@ -203,7 +203,7 @@ def _cube_scene(positions, quats, cell=None, angle=1.0, shape=None):
     h = np.eye(3) * 10.0 if cell is None else np.asarray(cell, dtype=float)
     pos = np.asarray(positions, dtype=float)
     st = State(h, pos @ np.linalg.inv(h).T, np.asarray(quats, dtype=float), np.zeros(len(pos), int), [shape])
-    pot.prepare([shape], st.species)
+    pot = pot.bind([shape], st.species)
     return FaceContacts(angle_deg=angle).compute(_input(st, pot))
 
 
@@ -397,7 +397,7 @@ def test_analyses_run_on_a_small_sphere_state(cls):
     L = (n * sph.volume / 0.6) ** (1 / 3)
     a = rng.normal(size=(3, 3))
     st = State(L * (np.eye(3) + 0.05 * (a + a.T)), rng.random((n, 3)), None, np.zeros(n, int), [sph])
-    pot.prepare([sph], st.species)
+    pot = pot.bind([sph], st.species)
     out = cls().compute(_input(st, pot))
     assert isinstance(out, dict) and out
     for k, v in out.items():

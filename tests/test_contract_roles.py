@@ -88,8 +88,8 @@ def _scene(pot_name, shape_name, density=0.4, n=8, seed=0, far=False):
     shape = _shape(shape_name)
     pot = _build("potentials", pot_name)[1]
     species = np.zeros(n, dtype=int)
-    pot.prepare([shape], species)
     radius = pot.interaction_radius(shape)
+    pot = pot.bind([shape], species)
     q = random_quaternions(rng, n) if shape.has_orientation else None
     if far:
         # a 2×2×2 lattice with spacing 2.5 interaction radii: nobody touches anybody (or an image)
@@ -173,7 +173,7 @@ def test_potentials_refuse_unsupported_shapes():
             shape = _shape(s)
             if not pot.supports(shape):
                 with pytest.raises(ValueError):
-                    pot.prepare([shape], np.zeros(2, dtype=int))
+                    pot.bind([shape], np.zeros(2, dtype=int))
 
 
 # --------------------------------------------------------------------------- cells

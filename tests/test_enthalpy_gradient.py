@@ -169,8 +169,7 @@ def test_sphere_gradient(cell, free, with_tau, broad):
 def test_spheres_meet_their_own_images():
     """The sphere configuration above really exercises self-image contacts."""
     state = sphere_state().symmetrized()
-    pot = registry.create("potentials", {"kind": "harmonic"})
-    pot.prepare(state.shapes, state.species)
+    pot = registry.create("potentials", {"kind": "harmonic"}).bind(state.shapes, state.species)
     radii = np.array([0.5 * s.diameter for s in state.shapes])[state.species]
     pl = BruteForce().pairs(state.fractional, state.cell, radii, 0.0)
     c = pot.contacts(state.positions, None, state.cell, pl.i, pl.j, pl.shift)
@@ -336,9 +335,8 @@ def test_rotation_invariance_of_the_potential_itself():
     """U and the virial's invariants under r → R r, q → R q, h → R h, without symmetrizing."""
     rng = np.random.default_rng(12)
     state = poly_state("cube", density=0.4)
-    pot = registry.create("potentials", {"kind": "overlap-volume"})
-    pot.prepare(state.shapes, state.species)
-    radii = np.full(state.n_grains, pot.interaction_radius(state.shapes[0]))
+    pot = registry.create("potentials", {"kind": "overlap-volume"}).bind(state.shapes, state.species)
+    radii = np.array(pot.interaction_radii)
     pl = BruteForce().pairs(state.fractional, state.cell, radii, 0.0)
     ev0 = pot.evaluate(state.positions, state.orientations, state.cell, pl.i, pl.j, pl.shift)
     assert ev0.energy > 0

@@ -172,8 +172,7 @@ def reference_sum(sh, species, pos, ori, h, pi, pj, ps, Y):
 def test_pair_loop_matches_sum_of_overlaps():
     sh, species, pos, ori, h, pi, pj, ps = periodic_scene()
     Y = 3.0
-    pot = OverlapVolume(modulus=Y)
-    pot.prepare(sh, species)
+    pot = OverlapVolume(modulus=Y).bind(sh, species)
     ev = pot.evaluate(pos, ori, h, pi, pj, ps)
     e, f, t, w, nc = reference_sum(sh, species, pos, ori, h, pi, pj, ps, Y)
     assert nc >= 5 and ev.n_contacts == nc
@@ -197,8 +196,7 @@ def _energy(pot, pos, ori, h, pi, pj, ps):
 
 def test_forces_torques_virial_against_finite_differences():
     sh, species, pos, ori, h, pi, pj, ps = periodic_scene(seed=3)
-    pot = OverlapVolume(modulus=1.0)
-    pot.prepare(sh, species)
+    pot = OverlapVolume(modulus=1.0).bind(sh, species)
     ev = pot.evaluate(pos, ori, h, pi, pj, ps)
     assert ev.n_contacts >= 5
     U = lambda p, o, hh: _energy(pot, p, o, hh, pi, pj, ps)  # noqa: E731
@@ -242,9 +240,9 @@ def test_potential_plugin_contract():
     assert pot.supports(c) and not pot.supports(shapes.create("sphere"))
     assert pot.interaction_radius(c) == pytest.approx(c.circumradius)
     with pytest.raises(ValueError):
-        pot.prepare([shapes.create("sphere")], np.zeros(2, int))
-    pot.prepare([c], np.zeros(2, int))
-    assert pot.stiffness_scale() == pytest.approx(0.5)
-    ev = pot.evaluate(np.array([[0, 0, 0], [3.0, 0, 0]]), np.tile([1.0, 0, 0, 0], (2, 1)), np.eye(3) * 10,
+        pot.bind([shapes.create("sphere")], np.zeros(2, int))
+    bound = pot.bind([c], np.zeros(2, int))
+    assert bound.stiffness_scale() == pytest.approx(0.5)
+    ev = bound.evaluate(np.array([[0, 0, 0], [3.0, 0, 0]]), np.tile([1.0, 0, 0, 0], (2, 1)), np.eye(3) * 10,
                       np.array([0]), np.array([1]), np.zeros((1, 3)))
     assert ev.energy == 0.0 and ev.n_contacts == 0 and ev.torques.shape == (2, 3)

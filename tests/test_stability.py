@@ -23,6 +23,7 @@ import pytest
 
 import granular
 from granular import registry
+from granular.potentials.base import bound
 from granular.simulation import Simulation
 from granular.state import State
 
@@ -153,10 +154,10 @@ def overlap_fractions(result) -> np.ndarray:
     """Overlap volume / V_p of every contact of a polyhedron packing's final state."""
     sim = Simulation(result.spec)
     st = result.state
-    sim.potential.prepare(st.shapes, st.species)
-    radii = np.array([sim.potential.interaction_radius(s) for s in st.shapes])[st.species]
+    pot = bound(sim.potential, st.shapes, st.species)
+    radii = np.array(pot.interaction_radii)
     pl = registry.create("broadphases", {"kind": "brute-force"}).pairs(st.fractional, st.cell, radii, 0.0)
-    c = sim.potential.contacts(st.positions, st.orientations, st.cell, pl.i, pl.j, pl.shift)
+    c = pot.contacts(st.positions, st.orientations, st.cell, pl.i, pl.j, pl.shift)
     vols = np.array([s.volume for s in st.shapes])[st.species]
     return c.overlap / (0.5 * (vols[c.i] + vols[c.j]))
 
@@ -546,14 +547,14 @@ def test_strongly_skewed_twin_sphere_precision_floor(jammed):
 def test_rigid_rotation_leaves_energy_and_stress_invariants(jammed, name):
     spec, st, p = jammed[name]
     sim = Simulation(spec)
-    sim.potential.prepare(st.shapes, st.species)
-    radii = np.array([sim.potential.interaction_radius(s) for s in st.shapes])[st.species]
+    pot = bound(sim.potential, st.shapes, st.species)
+    radii = np.array(pot.interaction_radii)
     pl = registry.create("broadphases", {"kind": "brute-force"}).pairs(st.fractional, st.cell, radii, 0.0)
     R = rotation_matrix(np.random.default_rng(7))
 
     def evaluate(cell, q):
         pos = st.fractional @ cell.T
-        ev = sim.potential.evaluate(pos, q, cell, pl.i, pl.j, pl.shift)
+        ev = pot.evaluate(pos, q, cell, pl.i, pl.j, pl.shift)
         V = abs(np.linalg.det(cell))
         sig = ev.virial / V
         lam = np.linalg.eigvalsh(0.5 * (sig + sig.T))

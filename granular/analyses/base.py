@@ -16,8 +16,10 @@ class AnalysisInput:
     Attributes
     ----------
     state : State
-    potential : Potential
-        Prepared for ``state``'s species.
+    potential : BoundPotential
+        The run's evaluator, bound for ``state``'s shapes and species
+        (:meth:`granular.potentials.base.Potential.bind`); an unbound
+        :class:`~granular.potentials.base.Potential` is accepted and bound on use.
     pressure : float
         External pressure of the stage (energy/length³).
     deviatoric : ndarray (3, 3)
@@ -38,10 +40,7 @@ class Analysis(Plugin, ABC):
 
 
 def contacts_of(data: AnalysisInput):
-    """All contacts of the state (pairs found with zero skin)."""
-    from ..broadphase.celllist import CellList
+    """All contacts of ``data.state`` (:func:`granular.contacts.state_contacts`, zero skin)."""
+    from ..contacts import state_contacts
 
-    st = data.state
-    radii = np.array([data.potential.interaction_radius(s) for s in st.shapes])[st.species]
-    pl = CellList(skin=0.0).pairs(st.fractional, st.cell, radii, 0.0)
-    return data.potential.contacts(st.positions, st.orientations, st.cell, pl.i, pl.j, pl.shift)
+    return state_contacts(data.state, data.potential)

@@ -45,27 +45,22 @@ class ContactAnalysis(Analysis):
     """Contact number ``Z`` with rattlers removed iteratively.
 
     A grain with fewer than ``min_contacts`` contacts among non-rattlers is a
-    rattler; removal repeats until stable.  Reports the mean ``Z`` of all grains,
+    rattler; removal repeats until stable (:func:`granular.contacts.rattlers`, the
+    same function the stage summary uses; a contact with a grain's own periodic
+    image counts twice, once per image it touches).  Reports the mean ``Z`` of all grains,
     of the non-rattlers, and the rattler count and fraction.
     """
 
     Params = ContactParams
 
     def compute(self, data: AnalysisInput) -> dict:
+        from ..contacts import default_min_contacts, rattlers
+
         c = contacts_of(data)
         st = data.state
-        n = st.n_grains
-        zmin = self.params.min_contacts or (7 if st.oriented.any() else 4)
-        alive = np.ones(n, dtype=bool)
-        while True:
-            keep = alive[c.i] & alive[c.j] & (c.i != c.j)
-            z = np.bincount(np.concatenate([c.i[keep], c.j[keep]]), minlength=n)
-            new = alive & (z >= zmin)
-            if np.array_equal(new, alive):
-                break
-            alive = new
-        zall = np.bincount(np.concatenate([c.i, c.j]), minlength=n)
-        return {"n_contacts": int(len(c.i)), "contact_number": float(zall.mean()),
-                "contact_number_nonrattler": float(z[alive].mean()) if alive.any() else 0.0,
-                "n_rattlers": int(n - alive.sum()), "rattler_fraction": float(1 - alive.mean()),
+        zmin = self.params.min_contacts or default_min_contacts(st)
+        r = rattlers(st.n_grains, c, zmin)
+        return {"n_contacts": int(len(c.i)), "contact_number": r.contact_number_all,
+                "contact_number_nonrattler": r.contact_number,
+                "n_rattlers": r.n_rattlers, "rattler_fraction": r.rattler_fraction,
                 "rattler_threshold": int(zmin)}

@@ -51,6 +51,7 @@ from __future__ import annotations
 import numpy as np
 
 from .._numba import jit
+from .pairs import add_pair, add_pair_torques
 from .rotation import quat_to_matrix
 
 #: Length of the result vector written by :func:`clip_reduce` / :func:`pair_overlap`:
@@ -873,27 +874,10 @@ def overlap_pair_loop(voff, verts, foff, normals, offsets, goff, gvmap, gnbr, gf
         fx = -c * res[1]
         fy = -c * res[2]
         fz = -c * res[3]
-        forces[j, 0] += fx
-        forces[j, 1] += fy
-        forces[j, 2] += fz
-        forces[i, 0] -= fx
-        forces[i, 1] -= fy
-        forces[i, 2] -= fz
-        torques[i, 0] -= c * res[7]
-        torques[i, 1] -= c * res[8]
-        torques[i, 2] -= c * res[9]
-        torques[j, 0] -= c * res[10]
-        torques[j, 1] -= c * res[11]
-        torques[j, 2] -= c * res[12]
-        virial[0, 0] += fx * dx
-        virial[0, 1] += fx * dy
-        virial[0, 2] += fx * dz
-        virial[1, 0] += fy * dx
-        virial[1, 1] += fy * dy
-        virial[1, 2] += fy * dz
-        virial[2, 0] += fz * dx
-        virial[2, 1] += fz * dy
-        virial[2, 2] += fz * dz
+        add_pair(forces, virial, i, j, fx, fy, fz, dx, dy, dz)
+        # torques −c ∂V/∂ω about each centroid (x − c·r and x + (−c)·r are the same IEEE number)
+        add_pair_torques(torques, i, j, -c * res[7], -c * res[8], -c * res[9],
+                         -c * res[10], -c * res[11], -c * res[12])
         pair_volume[k] = vol
         pair_force[k, 0] = fx
         pair_force[k, 1] = fy

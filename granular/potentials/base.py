@@ -1,12 +1,72 @@
-"""Abstract pair potential between grains, and the evaluation it returns."""
+"""Abstract pair potential between grains, its bound evaluator, and what they return.
+
+A :class:`Potential` is parameters plus the rules of which shapes it acts
+between.  ``potential.bind(shapes, species)`` prepares, once per run, the
+per-species tables its kernel reads and returns an immutable
+:class:`BoundPotential` that evaluates energies, forces and contacts::
+
+    bound = potential.bind(state.shapes, state.species)
+    ev = bound.evaluate(positions, orientations, cell, pair_i, pair_j, pair_shift)
+
+What a potential needs from a shape is declared as a structural protocol
+(:class:`Polyhedral`, :class:`Spherical`), not probed with ``hasattr``.
+"""
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
 from .._plugin import Plugin
+
+
+@runtime_checkable
+class Polyhedral(Protocol):
+    """A convex polyhedron as the clip kernel reads it (body frame, centroid at the origin).
+
+    Shapes satisfy it structurally (no base class needed): any object with these
+    attributes is accepted by :func:`granular.overlap.overlap` and the
+    overlap-volume potential.
+
+    Attributes
+    ----------
+    vertices : ndarray, shape (V, 3)
+        Vertices (length).
+    faces : sequence of int arrays
+        Vertex indices of each face, counter-clockwise seen from outside.
+    face_normals : ndarray, shape (F, 3)
+        Outward unit normals.
+    face_offsets : ndarray, shape (F,)
+        Plane offsets (length): the inside is ``face_normals @ x <= face_offsets``.
+    """
+
+    @property
+    def vertices(self) -> np.ndarray: ...
+
+    @property
+    def faces(self) -> Any: ...
+
+    @property
+    def face_normals(self) -> np.ndarray: ...
+
+    @property
+    def face_offsets(self) -> np.ndarray: ...
+
+
+@runtime_checkable
+class Spherical(Protocol):
+    """A sphere as a radial pair law reads it.
+
+    Attributes
+    ----------
+    diameter : float
+        Diameter (length).
+    """
+
+    @property
+    def diameter(self) -> float: ...
 
 
 @dataclass
@@ -77,26 +137,120 @@ class Contacts:
     overlap: np.ndarray
     depth: np.ndarray | None = None
 
+    def __len__(self) -> int:
+        return len(self.i)
+
+    def mean_depth(self) -> float:
+        """Mean contact depth (length; ``overlap`` where no ``depth`` is given), 0 without contacts."""
+        if not len(self.i):
+            return 0.0
+        return float(np.mean(self.overlap if self.depth is None else self.depth))
+
 
 class Potential(Plugin, ABC):
-    """Elastic interaction between grains, evaluated over a pair list.
+    """Elastic interaction between grains: parameters and the shapes it acts between.
 
-    A potential is prepared once for the species of a scene (building the
-    per-species tables its numba kernel reads) and then evaluated many times.
-    The per-pair loop lives inside the kernel, never in Python.
+    A potential is bound once to the shapes and species of a scene
+    (:meth:`bind`), which builds the per-species tables its numba kernel reads
+    and returns an immutable :class:`BoundPotential`; that evaluator is then
+    called many times.  The per-pair loop lives inside the kernel, never in Python.
     """
+
+    #: The :class:`BoundPotential` subclass :meth:`bind` builds.
+    Bound: type["BoundPotential"]
 
     @abstractmethod
     def supports(self, shape) -> bool:
         """Whether this potential can act between grains of ``shape``."""
 
     @abstractmethod
-    def prepare(self, shapes: list, species: np.ndarray) -> None:
-        """Build per-species tables for ``shapes`` (one per species id in ``species``)."""
-
-    @abstractmethod
     def interaction_radius(self, shape) -> float:
-        """Radius ``r`` such that grains ``a, b`` interact only if ``|d| < r_a + r_b``."""
+        """Radius ``r`` (length) such that grains ``a, b`` interact only if ``|d| < r_a + r_b``."""
+
+    def bind(self, shapes: list, species: np.ndarray) -> "BoundPotential":
+        """The evaluator of this potential for ``shapes`` and per-grain ``species``.
+
+        Parameters
+        ----------
+        shapes : list of Shape
+            One shape per species id.
+        species : array_like of int, shape (N,)
+            Species id of each grain, in ``[0, len(shapes))``.
+
+        Returns
+        -------
+        BoundPotential
+            Immutable; holds read-only per-species tables.
+
+        Raises
+        ------
+        ValueError
+            A shape the potential does not support, or species ids out of range.
+        """
+        return self.Bound(self, shapes, species)
+
+
+class BoundPotential(ABC):
+    """A potential bound to the shapes and species of one scene: immutable, evaluated many times.
+
+    Built by :meth:`Potential.bind`.  Every array it holds is read-only and no
+    attribute can be set after construction, so one evaluator can be shared by
+    every stage of a run, its summaries and its analyses.
+
+    Attributes
+    ----------
+    potential : Potential
+        The parameters it was bound from.
+    shapes : tuple of Shape
+        One per species.
+    species : ndarray of int64, shape (N,)
+        Species id of each grain (read-only).
+    interaction_radii : ndarray, shape (N,)
+        ``potential.interaction_radius`` of each grain (length, read-only).
+    """
+
+    def __init__(self, potential: Potential, shapes, species):
+        shapes = tuple(shapes)
+        for s in shapes:
+            if not potential.supports(s):
+                raise ValueError(f"the {potential.kind or type(potential).__name__!r} potential cannot act "
+                                 f"between grains of {getattr(s, 'kind', '') or type(s).__name__!r}")
+        species = np.array(species, dtype=np.int64, copy=True)
+        if species.ndim != 1:
+            raise ValueError("species must be a 1-d array of species ids")
+        if species.size and (species.min() < 0 or species.max() >= len(shapes)):
+            raise ValueError(f"species ids must lie in [0, {len(shapes)})")
+        radii = np.array([potential.interaction_radius(s) for s in shapes], dtype=float)[species]
+        values = dict(potential=potential, shapes=shapes, species=species, interaction_radii=radii)
+        values.update(self._tables(potential, shapes, species))
+        for name, value in values.items():
+            if isinstance(value, np.ndarray):
+                value.flags.writeable = False
+            object.__setattr__(self, name, value)
+
+    def _tables(self, potential, shapes, species) -> dict:
+        """The per-species tables of the kernel (arrays are made read-only by the caller)."""
+        return {}
+
+    def __setattr__(self, name, value):
+        raise AttributeError(f"{type(self).__name__} is immutable (bind the potential again instead)")
+
+    def __delattr__(self, name):
+        raise AttributeError(f"{type(self).__name__} is immutable")
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({self.potential!r}, n_grains={len(self.species)})"
+
+    def matches(self, shapes, species) -> bool:
+        """Whether this evaluator was bound for exactly ``shapes`` and ``species``."""
+        shapes = tuple(shapes)
+        species = np.asarray(species)
+        return (len(shapes) == len(self.shapes) and all(a is b or a == b for a, b in zip(shapes, self.shapes))
+                and species.shape == self.species.shape and bool(np.array_equal(species, self.species)))
+
+    @property
+    def n_grains(self) -> int:
+        return int(self.species.shape[0])
 
     @abstractmethod
     def evaluate(self, positions: np.ndarray, orientations: np.ndarray | None, cell: np.ndarray,
@@ -115,12 +269,36 @@ class Potential(Plugin, ABC):
             Candidate pairs from the broad phase.
         pair_shift : ndarray of float64, shape (M, 3)
             Integer image vectors ``n``: the separation is ``r_j - r_i + h n``.
+
+        Returns
+        -------
+        Evaluation
         """
 
     def contacts(self, positions, orientations, cell, pair_i, pair_j, pair_shift) -> Contacts:
-        """Per-contact forces and overlaps (for analyses); optional."""
+        """Per-contact forces and overlaps over candidate pairs (for summaries and analyses).
+
+        Same arguments as :meth:`evaluate`; only the pairs that interact are returned.
+        Optional: raises ``NotImplementedError`` where the potential has no per-contact data.
+        """
         raise NotImplementedError(f"{type(self).__name__} does not report per-contact data")
 
     def stiffness_scale(self) -> float:
         """A contact stiffness, energy/length², for the preconditioner."""
         return 1.0
+
+
+def bound(potential, shapes, species) -> BoundPotential:
+    """``potential`` bound to ``shapes`` and ``species``.
+
+    An unbound :class:`Potential` is bound here; a :class:`BoundPotential` is
+    returned as it is after checking that it was bound for the same shapes and
+    species (``ValueError`` otherwise).
+    """
+    if isinstance(potential, BoundPotential):
+        if not potential.matches(shapes, species):
+            raise ValueError("the potential was bound for other shapes or species than this state's")
+        return potential
+    if isinstance(potential, Potential):
+        return potential.bind(shapes, species)
+    raise TypeError(f"expected a Potential or a BoundPotential, got {type(potential).__name__}")

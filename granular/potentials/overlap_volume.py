@@ -5,67 +5,48 @@ import numpy as np
 from pydantic import Field
 
 from .._plugin import Parameters
-from .base import Contacts, Evaluation, Potential
+from .base import BoundPotential, Contacts, Evaluation, Polyhedral, Potential
 
 
 class OverlapVolumeParams(Parameters):
     modulus: float = Field(1.0, gt=0, description="Modulus Y (energy/length³). Pressure is in units of Y.")
 
 
-class OverlapVolume(Potential):
-    """``E_ab = 0.25 Y V_ab² / V_p``, ``V_ab`` the intersection volume of grains ``a`` and ``b``.
+class BoundOverlapVolume(BoundPotential):
+    """:class:`OverlapVolume` bound to a scene: the packed clip tables of its species.
 
-    Forces and torques are the exact derivatives of the energy, computed from
-    the faces of the clipped intersection polyhedron
-    (:mod:`granular.kernels.clip`): ``F_b = −(Y V/2V_p) Σ_{faces of b} n area``,
-    torques likewise from the faces' first moments about each centroid.
-
-    For unlike species, ``V_p = (V_a + V_b)/2`` (the mean grain volume).
-
-    Units: lengths as the shapes', energies in ``Y·length³``, pressure in ``Y``.
-
-    References
+    Attributes
     ----------
-    K. C. Smith, I. Srivastava, T. S. Fisher, M. Alam, Phys. Rev. E 89, 042203 (2014).
+    tables : tuple of ndarray
+        ``voff, verts, foff, normals, offsets, goff, gvmap, gnbr, gflab``
+        (:func:`granular.kernels.clip.pack_species`), read-only.
+    volumes : ndarray, shape (S,)
+        Volume of each species (length³).
+    radii : ndarray, shape (S,)
+        Bounding radius of each species used by the kernel's sphere checks
+        (never below the farthest vertex).
     """
 
-    Params = OverlapVolumeParams
+    _TABLE_KEYS = ("voff", "verts", "foff", "normals", "offsets", "goff", "gvmap", "gnbr", "gflab")
 
-    def supports(self, shape) -> bool:
-        from ..overlap import is_polyhedron
-
-        return bool(getattr(shape, "has_orientation", False)) and is_polyhedron(shape)
-
-    def interaction_radius(self, shape) -> float:
-        return float(shape.circumradius)
-
-    def prepare(self, shapes, species) -> None:
+    def _tables(self, potential, shapes, species) -> dict:
         from ..kernels import clip
         from ..overlap import packed
 
-        for s in shapes:
-            if not self.supports(s):
-                raise ValueError(f"the overlap-volume potential acts between convex polyhedra; got "
-                                 f"{getattr(s, 'kind', type(s).__name__)!r}")
-        species = np.ascontiguousarray(species, dtype=np.int64)
-        if species.ndim != 1:
-            raise ValueError("species must be a 1-d array of species ids")
-        if species.size and (species.min() < 0 or species.max() >= len(shapes)):
-            raise ValueError(f"species ids must lie in [0, {len(shapes)})")
         packs = [packed(s) for s in shapes]
-        self._tables = clip.pack_species(packs)
-        self._volume = np.array([float(s.volume) for s in shapes])
-        # bounding radius used by the kernel's sphere checks: never below the farthest vertex
-        self._radius = np.array([max(float(s.circumradius), float(np.linalg.norm(p["verts"], axis=1).max()))
-                                 for s, p in zip(shapes, packs)])
-        self._species = species
+        t = clip.pack_species(packs)
+        tables = tuple(t[k] for k in self._TABLE_KEYS)
+        for a in tables:
+            a.flags.writeable = False
+        volumes = np.array([float(s.volume) for s in shapes])
+        radii = np.array([max(float(s.circumradius), float(np.linalg.norm(p["verts"], axis=1).max()))
+                          for s, p in zip(shapes, packs)])
+        return {"tables": tables, "volumes": volumes, "radii": radii}
 
     def _run(self, positions, orientations, cell, pair_i, pair_j, pair_shift):
         from ..kernels.clip import overlap_pair_loop
 
-        if not hasattr(self, "_tables"):
-            raise RuntimeError("call prepare(shapes, species) before evaluate")
-        n = self._species.shape[0]
+        n = self.species.shape[0]
         positions = np.ascontiguousarray(positions, dtype=np.float64)
         if positions.shape != (n, 3):
             raise ValueError(f"positions must have shape ({n}, 3), got {positions.shape}")
@@ -74,13 +55,12 @@ class OverlapVolume(Potential):
         orientations = np.ascontiguousarray(orientations, dtype=np.float64)
         if orientations.shape != (n, 4):
             raise ValueError(f"orientations must have shape ({n}, 4), got {orientations.shape}")
-        t = self._tables
-        out = overlap_pair_loop(t["voff"], t["verts"], t["foff"], t["normals"], t["offsets"], t["goff"],
-                                t["gvmap"], t["gnbr"], t["gflab"], self._volume, self._radius, self._species,
+        out = overlap_pair_loop(*self.tables, self.volumes, self.radii, self.species,
                                 positions, orientations, np.ascontiguousarray(cell, dtype=np.float64),
                                 np.ascontiguousarray(pair_i, dtype=np.int64),
                                 np.ascontiguousarray(pair_j, dtype=np.int64),
-                                np.ascontiguousarray(pair_shift, dtype=np.float64), float(self.params.modulus))
+                                np.ascontiguousarray(pair_shift, dtype=np.float64),
+                                float(self.potential.params.modulus))
         if out[8] != 0:
             raise RuntimeError(f"clip work buffers overflowed for {out[8]} pairs (please report)")
         return out
@@ -102,17 +82,47 @@ class OverlapVolume(Potential):
         positions = np.asarray(positions, dtype=np.float64)
         branch = positions[pair_j] - positions[pair_i] + pair_shift @ np.asarray(cell, dtype=np.float64).T
         vm, fm = vol[mask], force[mask]
-        vp = 0.5 * (self._volume[self._species[pair_i[mask]]] + self._volume[self._species[pair_j[mask]]])
+        vp = 0.5 * (self.volumes[self.species[pair_i[mask]]] + self.volumes[self.species[pair_j[mask]]])
         fnorm = np.sqrt(np.einsum("ij,ij->i", fm, fm))
+        modulus = self.potential.params.modulus
         with np.errstate(divide="ignore", invalid="ignore"):
-            depth = np.where(fnorm > 0, self.params.modulus * vm * vm / (2.0 * vp * fnorm), 0.0)
+            depth = np.where(fnorm > 0, modulus * vm * vm / (2.0 * vp * fnorm), 0.0)
         return Contacts(pair_i[mask], pair_j[mask], pair_shift[mask], fm, branch[mask], vm, depth)
 
     def stiffness_scale(self) -> float:
         """``Y V_p^{1/3} / 2``: ``d²E/dδ²`` of a face–face contact of area ``V_p^{2/3}``.
 
         (``V = A δ`` gives ``E = Y A² δ²/(4 V_p)``, stiffness ``Y A²/(2 V_p)``.)
-        ``V_p`` is the mean species volume; before ``prepare``, ``Y/2``.
+        ``V_p`` is the mean species volume.
         """
-        vp = float(np.mean(self._volume)) if hasattr(self, "_volume") else 1.0
-        return 0.5 * self.params.modulus * vp ** (1.0 / 3.0)
+        vp = float(np.mean(self.volumes))
+        return 0.5 * self.potential.params.modulus * vp ** (1.0 / 3.0)
+
+
+class OverlapVolume(Potential):
+    """``E_ab = 0.25 Y V_ab² / V_p``, ``V_ab`` the intersection volume of grains ``a`` and ``b``.
+
+    Acts between shapes with orientation that are
+    :class:`~granular.potentials.base.Polyhedral` (convex polyhedra).
+    Forces and torques are the exact derivatives of the energy, computed from
+    the faces of the clipped intersection polyhedron
+    (:mod:`granular.kernels.clip`): ``F_b = −(Y V/2V_p) Σ_{faces of b} n area``,
+    torques likewise from the faces' first moments about each centroid.
+
+    For unlike species, ``V_p = (V_a + V_b)/2`` (the mean grain volume).
+
+    Units: lengths as the shapes', energies in ``Y·length³``, pressure in ``Y``.
+
+    References
+    ----------
+    K. C. Smith, I. Srivastava, T. S. Fisher, M. Alam, Phys. Rev. E 89, 042203 (2014).
+    """
+
+    Params = OverlapVolumeParams
+    Bound = BoundOverlapVolume
+
+    def supports(self, shape) -> bool:
+        return bool(getattr(shape, "has_orientation", False)) and isinstance(shape, Polyhedral)
+
+    def interaction_radius(self, shape) -> float:
+        return float(shape.circumradius)
