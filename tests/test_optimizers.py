@@ -451,3 +451,150 @@ def test_contract_converged_at_start(name):
     p.g0 = 1.0
     res = cls(**cls.example_params()).minimize(p, p.c.copy())
     assert res.converged and res.iterations == 0
+
+
+# --------------------------------------------------------------------------- one loop, one iteration limit
+@pytest.mark.parametrize("name", NAMES)
+def test_optimizer_max_iterations_is_refused(name):
+    """Issue #12: ``optimizer.max_iterations`` was accepted and ignored (5 ran 881 iterations)."""
+    cls = registry.load("optimizers", name)
+    with pytest.raises(ValidationError, match="optimizer.max_iterations: not an optimizer parameter; "
+                                              "the iteration limit is convergence.max_iterations"):
+        cls(max_iterations=5)
+
+
+def test_validate_refuses_optimizer_max_iterations(tmp_path):
+    from conftest import run_cli, sphere_spec, write_json
+
+    spec = write_json(tmp_path / "s.json", sphere_spec(4, 4, optimizer={"kind": "fire", "max_iterations": 5}))
+    proc = run_cli("validate", spec, check_rc=2)
+    assert "optimizer.max_iterations: not an optimizer parameter; the iteration limit is " \
+           "convergence.max_iterations" in proc.stderr
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_minimize_default_iteration_limit(name, monkeypatch):
+    """Called from Python without a limit, the loop stops at ``base.DEFAULT_MAX_ITERATIONS``."""
+    from granular.optimizers import base
+
+    assert base.DEFAULT_MAX_ITERATIONS == 1_000_000
+    monkeypatch.setattr(base, "DEFAULT_MAX_ITERATIONS", 4)
+    cls = registry.load("optimizers", name)
+    p = Quadratic(preconditioner="identity")
+    res = cls().minimize(p, p.x0())
+    assert (res.iterations, res.converged) == (4, False)
+    assert res.message == "maximum number of iterations reached"
+
+
+def _trace(res, infos):
+    return ([(i.iteration, i.evaluations, i.x.tobytes(), i.value, i.gradient.tobytes()) for i in infos],
+            res.iterations, res.evaluations, res.x.tobytes(), res.value, res.message, res.converged)
+
+
+@pytest.mark.parametrize("name", NAMES)
+@pytest.mark.parametrize("problem", ["quadratic", "walled", "rebasing"])
+def test_iterate_is_minimize(name, problem):
+    """``iterate`` yields exactly what ``minimize`` passes to its callback, and ends with its result."""
+    cls = registry.load("optimizers", name)
+    make = {"quadratic": lambda: Quadratic(preconditioner="noisy"), "walled": Walled,
+            "rebasing": Rebasing}[problem]
+    p1 = make()
+    seen = []
+    r1 = cls().minimize(p1, p1.x0(), callback=seen.append, max_iterations=4000)
+    p2 = make()
+    run = cls().iterate(p2, p2.x0(), max_iterations=4000)
+    infos = list(run)
+    assert run.done
+    assert _trace(run.result, infos) == _trace(r1, seen)
+    assert p1.evaluations == p2.evaluations
+
+
+@pytest.mark.parametrize("name", NAMES)
+def test_iterate_break_stops_like_a_callback(name):
+    cls = registry.load("optimizers", name)
+    p = Quadratic(n=30, preconditioner="identity")
+    run = cls().iterate(p, p.x0())
+    for info in run:
+        if info.iteration == 3:
+            break
+    res = run.result
+    assert res.iterations == 3 and not res.converged
+    assert res.message == "stopped by callback"
+    run = cls().iterate(p, p.x0())
+    for info in run:
+        if info.iteration == 2:
+            run.stop("stopped by an observer")
+    assert run.result.iterations == 2 and run.result.message == "stopped by an observer"
+
+
+@pytest.mark.parametrize("cls", OURS)
+@pytest.mark.parametrize("at", [1, 7, 40])
+def test_resume_through_iterate_is_bit_identical(cls, at):
+    """A snapshot taken at any iteration continues bit-for-bit (Rosenbrock, absolute check)."""
+    full = []
+    ref = cls().minimize(Rosenbrock(10), Rosenbrock(10).x0(), callback=full.append, max_iterations=5000)
+    assert ref.converged and ref.iterations > at
+    snap = {}
+    run = cls().iterate(Rosenbrock(10), Rosenbrock(10).x0(), max_iterations=5000)
+    for info in run:
+        if info.iteration == at:
+            snap = {"x": info.x, "state": info.snapshot()}
+            break
+    rest = list(cls().iterate(Rosenbrock(10), snap["x"], max_iterations=5000, resume=snap["state"]))
+    res_run = cls().iterate(Rosenbrock(10), snap["x"], max_iterations=5000, resume=snap["state"])
+    for _ in res_run:
+        pass
+    assert [i.x.tobytes() for i in rest] == [i.x.tobytes() for i in full[at:]]
+    assert [i.evaluations for i in rest] == [i.evaluations for i in full[at:]]
+    assert (res_run.result.iterations, res_run.result.evaluations, res_run.result.x.tobytes()) == \
+        (ref.iterations, ref.evaluations, ref.x.tobytes())
+
+
+def test_an_optimizer_writes_only_its_step():
+    """A third-party optimizer: preconditioned gradient descent at the step cap, nothing else.
+
+    The base class does the first evaluation, checks, rebases, counts, stops and resumes."""
+    from granular.optimizers.base import StepOutcome
+
+    class Descent(Optimizer):
+        def start(self, problem, point):
+            return {"steps": 0}
+
+        def step(self, problem, point, state):
+            d = -0.6 * problem.preconditioner(point.x) * point.gradient
+            d *= min(1.0, problem.max_step(point.x, d))
+            xn = point.x + d
+            f, g, finite = point.evaluate(problem, xn)
+            if not finite:
+                return StepOutcome.stop("non-finite")
+            state["steps"] += 1
+            return StepOutcome.moved(xn, f, g)
+
+        def snapshot(self, state):
+            return dict(state)
+
+        def restore(self, problem, point, snapshot):
+            return {"steps": snapshot["steps"]}
+
+    p = Rebasing(preconditioner="exact", scale=1.0)
+    seen = []
+    res = Descent().minimize(p, p.x0(), callback=seen.append, max_iterations=20000)
+    assert res.converged, res.message
+    assert p.rebases == 3
+    assert res.evaluations == p.evaluations == res.iterations + 1 + p.rebases
+    assert [i.iteration for i in seen] == list(range(1, res.iterations + 1))
+    assert seen[-1].snapshot() == {"steps": res.iterations, "iteration": res.iterations,
+                                   "evaluations": res.evaluations}
+    capped = Descent().minimize(Quadratic(), Quadratic().x0(), max_iterations=3)
+    assert capped.iterations == 3 and capped.message == "maximum number of iterations reached"
+
+
+def test_scipy_iterate_abandoned_frees_its_thread():
+    import threading
+
+    p = Quadratic(n=30, preconditioner="identity")
+    run = ScipyLBFGSB().iterate(p, p.x0())
+    next(run)
+    assert any(t.name == "granular-optimizer" for t in threading.enumerate())
+    run.close()
+    assert not any(t.name == "granular-optimizer" for t in threading.enumerate())
