@@ -25,16 +25,16 @@ from pathlib import Path
 SPEC_MD = Path(__file__).resolve().parent / "spec.md"
 DISTRIBUTIONS = ("granular",)
 
-#: $defs name of a plugin role → (registry role, singular title, where it appears in a spec)
-ROLES = {
-    "ShapeEntry": ("shapes", "Shapes", "grains[].shape"),
-    "PotentialEntry": ("potentials", "Potentials", "potential"),
-    "CellEntry": ("cells", "Cells", "cell"),
-    "OptimizerEntry": ("optimizers", "Optimizers", "optimizer"),
-    "ProtocolEntry": ("protocols", "Protocols", "protocol"),
-    "BroadPhaseEntry": ("broadphases", "Broad phases", "broad_phase"),
-    "AnalysisEntry": ("analyses", "Analyses", "analyses[]"),
-}
+
+def _roles() -> dict:
+    """$defs name of a plugin role → (registry role, title, where it appears in a spec),
+    from the one table of roles, ``granular.registry.ROLES``."""
+    from granular import registry
+
+    return {r.entry_type: (r.name, r.plural.capitalize(), r.field) for r in registry.ROLES}
+
+
+ROLES = _roles()
 
 #: $defs name of a fixed section → (where it appears in a spec, anchor)
 SECTIONS = {

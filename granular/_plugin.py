@@ -16,7 +16,7 @@ import typing
 from dataclasses import dataclass
 from typing import Annotated, Any, ClassVar
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, ValidationError
+from pydantic import BaseModel, BeforeValidator, ConfigDict, ValidationError
 from pydantic.json_schema import WithJsonSchema
 
 from . import registry
@@ -67,7 +67,8 @@ def validate_entry(role: str, value: Any) -> dict:
     """
     r = registry.role(role)
     if not isinstance(value, dict):
-        raise ValueError(f"expected an object with a 'kind' naming {registry.article(r.singular)}")
+        raise ValueError(f"expected an object (a JSON dictionary) with a 'kind' naming "
+                         f"{registry.article(r.singular)}, got {type(value).__name__} {value!r:.40}")
     value = dict(value)
     kind = value.pop("kind", None)
     if not isinstance(kind, str):
@@ -101,13 +102,18 @@ def PluginField(role: str) -> Any:
     Parameters
     ----------
     role : str
-        A role of :data:`granular.registry.ROLES`; checked here.
+        A role of :data:`granular.registry.ROLES`.
+
+    Raises
+    ------
+    granular.registry.RegistryError
+        ``role`` is not a role (checked when the type is made, not when it is used).
     """
     r = registry.role(role)
     schema = {"type": "object", "required": ["kind"],
               "properties": {"kind": {"type": "string", "description": f"A registered {r.singular}."}},
               SCHEMA_ROLE_KEY: r.name}
-    return Annotated[dict[str, Any], AfterValidator(lambda v, _role=r.name: validate_entry(_role, v)),
+    return Annotated[dict[str, Any], BeforeValidator(lambda v, _role=r.name: validate_entry(_role, v)),
                      WithJsonSchema(schema), PluginRole(r.name)]
 
 

@@ -35,14 +35,16 @@ class Role:
         Where entries of this role sit in a run spec: a top-level field of
         :class:`granular.spec.RunSpec`, ``[]`` marking a list
         (``"grains[].shape"``, ``"analyses[]"``).
-    singular : str
-        One plugin of the role, in words (``"broad phase"``), used in messages.
+    singular, plural : str
+        One plugin of the role and several, in words (``"broad phase"``,
+        ``"broad phases"``), used in messages and documentation.
     """
 
     name: str
     group: str
     field: str
     singular: str
+    plural: str
 
     @property
     def entry_type(self) -> str:
@@ -52,13 +54,13 @@ class Role:
 
 #: Every plugin role, once.  Everything else that lists roles is derived from this table.
 ROLES: tuple[Role, ...] = (
-    Role("shapes", "granular.shapes", "grains[].shape", "shape"),
-    Role("potentials", "granular.potentials", "potential", "potential"),
-    Role("cells", "granular.cells", "cell", "cell"),
-    Role("optimizers", "granular.optimizers", "optimizer", "optimizer"),
-    Role("protocols", "granular.protocols", "protocol", "protocol"),
-    Role("broadphases", "granular.broadphases", "broad_phase", "broad phase"),
-    Role("analyses", "granular.analyses", "analyses[]", "analysis"),
+    Role("shapes", "granular.shapes", "grains[].shape", "shape", "shapes"),
+    Role("potentials", "granular.potentials", "potential", "potential", "potentials"),
+    Role("cells", "granular.cells", "cell", "cell", "cells"),
+    Role("optimizers", "granular.optimizers", "optimizer", "optimizer", "optimizers"),
+    Role("protocols", "granular.protocols", "protocol", "protocol", "protocols"),
+    Role("broadphases", "granular.broadphases", "broad_phase", "broad phase", "broad phases"),
+    Role("analyses", "granular.analyses", "analyses[]", "analysis", "analyses"),
 )
 
 #: Role name → :class:`Role`.
@@ -122,8 +124,8 @@ def _dist(ep: EntryPoint) -> tuple[str, str]:
     return dist.metadata["Name"], dist.version
 
 
-#: Classes registered in-process, by role: name → (class, info).
-_REGISTERED: dict[str, dict[str, tuple[type, PluginInfo]]] = {r.name: {} for r in ROLES}
+#: Classes registered in-process, by role: name → (class, info, may shadow an entry point).
+_REGISTERED: dict[str, dict[str, tuple[type, PluginInfo, bool]]] = {r.name: {} for r in ROLES}
 #: Loaded classes, by (role, name).
 _LOADED: dict[tuple[str, str], type] = {}
 
@@ -147,9 +149,18 @@ def _entry_point_entries(role_name: str) -> dict[str, tuple[EntryPoint, PluginIn
 
 
 def _entries(role_name: str) -> dict[str, tuple[_Source, PluginInfo]]:
-    """Every plugin of the role: entry points, then in-process registrations over them."""
+    """Every plugin of the role: entry points, then in-process registrations over them.
+
+    An entry point that appeared after a registration of the same name (without
+    ``replace=True``) is a clash, like two entry points of the same name."""
     found: dict[str, tuple[_Source, PluginInfo]] = dict(_entry_point_entries(role_name))
-    for name, (cls, info) in _REGISTERED[role_name].items():
+    for name, (cls, info, shadow) in _REGISTERED[role_name].items():
+        if name in found and not shadow:
+            other = found[name][1]
+            raise RegistryError(
+                f"{role_name} plugin {name!r} is registered twice: in-process ({info.value}) and by "
+                f"{other.distribution} ({other.value}); unregister the first or register it with "
+                f"replace=True")
         found[name] = (cls, info)
     return found
 
@@ -213,7 +224,7 @@ def register(role_name: str, name: str, cls: type, *, replace: bool = False) -> 
                                 f"from {other.distribution}); pass replace=True to replace it")
     module = getattr(cls, "__module__", "__main__") or "__main__"
     info = PluginInfo(r.name, name, f"{module}:{cls.__qualname__}", module, IN_PROCESS, IN_PROCESS)
-    _REGISTERED[r.name][name] = (cls, info)
+    _REGISTERED[r.name][name] = (cls, info, replace)
     _LOADED.pop((r.name, name), None)
     return info
 

@@ -203,3 +203,161 @@ def test_cli_lists_third_party_plugin():
     found = [p for p in js["shapes"] if p["name"] == "truncated-tetrahedron"]
     assert found and found[0]["distribution"] == "granular-extra-shapes"
     assert registry.info("shapes", "truncated-tetrahedron").distribution == "granular-extra-shapes"
+
+
+# --------------------------------------------------------------------------- the role table
+def test_roles_are_listed_once():
+    """GROUPS, the spec's entry fields and the schema's definitions all come from ROLES."""
+    from granular._plugin import plugin_fields
+    from granular.spec import GrainSpec, RunSpec, run_spec_schema
+
+    assert [r.name for r in registry.ROLES] == list(registry.GROUPS)
+    assert all(registry.GROUPS[r.name] == r.group == f"granular.{r.name}" for r in registry.ROLES)
+    spec_fields = plugin_fields(RunSpec)
+    for r in registry.ROLES:
+        if r.field == "grains[].shape":
+            assert plugin_fields(GrainSpec)["shape"] == ("shapes", False)
+        else:
+            name, many = r.field.removesuffix("[]"), r.field.endswith("[]")
+            assert spec_fields.pop(name) == (r.name, many), r
+    assert not spec_fields, f"RunSpec plugin fields missing from registry.ROLES: {spec_fields}"
+    defs = run_spec_schema()["$defs"]
+    for r in registry.ROLES:
+        assert len(defs[r.entry_type]["oneOf"]) == len(registry.available(r.name)), r
+    assert registry.ROLE["broadphases"].entry_type == "BroadPhaseEntry"
+    assert registry.ROLE["analyses"].singular == "analysis"
+
+
+def test_unknown_analysis_message_is_singular():
+    with pytest.raises(registry.RegistryError, match="unknown analysis 'blob'"):
+        registry.load("analyses", "blob")
+
+
+# --------------------------------------------------------------------------- in-process registration
+class _Gel(Plugin):
+    """An in-process test plugin with one parameter."""
+
+    from granular._plugin import Parameters as _P
+
+    class Params(_P):
+        stiffness: float = 1.0
+
+
+@pytest.fixture
+def inprocess():
+    """Names registered by the test, unregistered afterwards (even if it fails)."""
+    made = []
+
+    def reg(role, name, cls, **kw):
+        info = registry.register(role, name, cls, **kw)
+        made.append((role, name))
+        return info
+    yield reg
+    for role, name in reversed(made):
+        if name in registry._REGISTERED[role]:
+            registry.unregister(role, name)
+
+
+def test_register_is_visible_everywhere(inprocess, capsys):
+    from granular import cli
+
+    assert "gel" not in registry.available("analyses")
+    info = inprocess("analyses", "gel", _Gel)
+    assert "gel" in registry.available("analyses")
+    assert registry.load("analyses", "gel") is _Gel and _Gel.kind == "gel"
+    obj = registry.create("analyses", {"kind": "gel", "stiffness": 2.0})
+    assert isinstance(obj, _Gel) and obj.params.stiffness == 2.0
+    assert obj.to_spec() == {"kind": "gel", "stiffness": 2.0}
+    # provenance: in-process, the class's module
+    assert info == registry.info("analyses", "gel")
+    assert info.source == registry.IN_PROCESS and info.version == "in-process"
+    assert info.distribution == __name__ and info.value == f"{__name__}:_Gel"
+    assert info in registry.all_plugins()["analyses"]
+    # spec validation fills its defaults and refuses bad parameters
+    from granular.spec import RunSpec, SpecError
+
+    spec = RunSpec.from_data({**SPHERE_SPEC, "analyses": [{"kind": "gel"}]})
+    assert spec.analyses == [{"kind": "gel", "stiffness": 1.0}]
+    assert ("analyses", {"kind": "gel", "stiffness": 1.0}) in spec.plugin_entries()
+    with pytest.raises(SpecError, match="stiffness"):
+        RunSpec.from_data({**SPHERE_SPEC, "analyses": [{"kind": "gel", "stiffness": "soft"}]})
+    # granular plugins, run in this process
+    assert cli.main(["plugins"]) == 0
+    line = [ln for ln in capsys.readouterr().out.splitlines() if ln.split()[:1] == ["gel"]]
+    assert len(line) == 1 and f"{__name__}:_Gel" in line[0] and "in-process" in line[0]
+    assert cli.main(["plugins", "--json"]) == 0
+    listed = [p for p in json.loads(capsys.readouterr().out)["analyses"] if p["name"] == "gel"]
+    assert listed and listed[0]["source"] == "in-process"
+
+
+def test_unregister(inprocess):
+    inprocess("analyses", "gel", _Gel)
+    registry.unregister("analyses", "gel")
+    assert "gel" not in registry.available("analyses")
+    with pytest.raises(registry.RegistryError, match="unknown analysis 'gel'"):
+        registry.load("analyses", "gel")
+    with pytest.raises(registry.RegistryError, match="not registered in-process"):
+        registry.unregister("analyses", "gel")
+    with pytest.raises(registry.RegistryError, match="not registered in-process"):
+        registry.unregister("shapes", "cube")            # entry points cannot be unregistered
+    assert "cube" in registry.available("shapes")
+
+
+def test_register_clash_with_an_entry_point_is_an_error(inprocess):
+    from granular.shapes.platonic import Tetrahedron
+
+    class MyCube(Tetrahedron):
+        pass
+
+    with pytest.raises(registry.RegistryError) as exc:
+        inprocess("shapes", "cube", MyCube)
+    msg = str(exc.value)
+    assert "'cube'" in msg and "granular.shapes.platonic:Cube" in msg and "replace=True" in msg
+    assert registry.load("shapes", "cube").__name__ == "Cube"      # nothing changed
+    # replace=True shadows the entry point until unregistered
+    inprocess("shapes", "cube", MyCube, replace=True)
+    assert registry.load("shapes", "cube") is MyCube
+    assert registry.info("shapes", "cube").source == registry.IN_PROCESS
+    assert registry.available("shapes").count("cube") == 1
+    registry.unregister("shapes", "cube")
+    assert registry.load("shapes", "cube").__name__ == "Cube"
+    assert registry.info("shapes", "cube").distribution == "granular"
+
+
+def test_register_clash_with_an_earlier_registration_is_an_error(inprocess):
+    class Other(_Gel):
+        pass
+
+    inprocess("analyses", "gel", _Gel)
+    with pytest.raises(registry.RegistryError, match="already exists.*in-process"):
+        inprocess("analyses", "gel", Other)
+    assert registry.load("analyses", "gel") is _Gel
+    inprocess("analyses", "gel", Other, replace=True)
+    assert registry.load("analyses", "gel") is Other
+    # refresh() forgets entry points, not registrations
+    registry.refresh()
+    assert registry.load("analyses", "gel") is Other
+
+
+def test_register_refuses_bad_input(inprocess):
+    with pytest.raises(registry.RegistryError, match="roles are"):
+        inprocess("flavours", "gel", _Gel)
+    with pytest.raises(registry.RegistryError, match="not a granular plugin class"):
+        inprocess("analyses", "gel", object)
+    with pytest.raises(registry.RegistryError, match="not a granular plugin class"):
+        inprocess("analyses", "gel", _Gel())
+    with pytest.raises(registry.RegistryError, match="name"):
+        inprocess("analyses", "", _Gel)
+    assert "gel" not in registry.available("analyses")
+
+
+def test_entry_point_installed_after_a_registration_is_a_clash(monkeypatch, fresh_registry, inprocess):
+    """A registration does not silently shadow an entry point that appears later (refresh)."""
+    inprocess("potentials", "lennard-jones", _Gel)
+    group = registry.GROUPS["potentials"]
+    ep = _ep("lennard-jones", "pkg_a:LJ", group, _FakeDist("pkg-a", "1.0"))
+    monkeypatch.setattr(registry, "entry_points", _fake_entry_points([ep]))
+    registry.refresh()
+    with pytest.raises(registry.RegistryError) as exc:
+        registry.available("potentials")
+    assert "pkg-a" in str(exc.value) and f"{__name__}:_Gel" in str(exc.value)

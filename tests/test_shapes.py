@@ -14,7 +14,7 @@ from granular import registry, shapes
 from granular.shapes.mesh import MeshPolyhedron
 from granular.shapes.octahedral import OctahedralFamily, edge_to_face_length_ratio, octahedral_vertices
 from granular.shapes.platonic import Cube, Dodecahedron, Icosahedron, Octahedron, Tetrahedron
-from granular.shapes.polyhedron import ConvexPolyhedron, SolidParams
+from granular.shapes.polyhedron import ConvexPolyhedron, SolidParams, mass_properties
 
 PLATONIC = {"tetrahedron": (Tetrahedron, 4, 4, 3), "cube": (Cube, 8, 6, 4), "octahedron": (Octahedron, 6, 8, 3),
             "dodecahedron": (Dodecahedron, 20, 12, 5), "icosahedron": (Icosahedron, 12, 20, 3)}
@@ -529,3 +529,61 @@ def test_importing_shapes_does_not_import_trimesh():
             "assert 'trimesh' not in sys.modules, 'trimesh imported'; "
             "granular.shapes.create('cube'); assert 'trimesh' not in sys.modules")
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_subclass_params_without_volume_field_gives_unit_volume():
+    """A subclass with its own parameter model that declares no ``volume`` is scaled to unit
+    volume (it used to keep the raw size of its vertices: here a box of volume 8 h)."""
+    from pydantic import Field
+
+    from granular._plugin import Parameters
+
+    class BoxParams(Parameters):
+        height: float = Field(2.0, gt=0)
+
+    class Box(ConvexPolyhedron):
+        Params = BoxParams
+
+        @staticmethod
+        def _raw_vertices(params):
+            return [[x, y, z * params.height] for x, y, z in itertools.product((-1.0, 1.0), repeat=3)]
+
+    tall = Box(height=3.0)
+    assert tall.volume == 1.0
+    assert np.isclose(mass_properties(tall.vertices, tall.faces)[0], 1.0, rtol=1e-12, atol=0)
+    extents = tall.vertices.max(axis=0) - tall.vertices.min(axis=0)
+    assert np.allclose(extents / extents[0], [1.0, 1.0, 3.0], rtol=1e-12, atol=0)
+
+
+def test_subclass_params_with_volume_field_follow_it():
+    from pydantic import Field
+
+    from granular._plugin import Parameters
+
+    class BoxParams(Parameters):
+        height: float = Field(2.0, gt=0)
+        volume: float | None = Field(1.0)
+
+    class Box(ConvexPolyhedron):
+        Params = BoxParams
+
+        @staticmethod
+        def _raw_vertices(params):
+            return [[x, y, z * params.height] for x, y, z in itertools.product((-1.0, 1.0), repeat=3)]
+
+    assert Box(volume=5.0).volume == 5.0
+    assert np.isclose(Box(height=3.0, volume=None).volume, 24.0, rtol=1e-12, atol=0)   # raw size kept
+    assert Box().volume == 1.0
+
+
+def test_polyhedron_parameters_cannot_be_changed():
+    """Shapes are shared (a spec builds them once for every user), so their parameters are
+    immutable: frozen, with the vertices as tuples."""
+    p = shapes.create("polyhedron", vertices=IRREGULAR)
+    with pytest.raises(TypeError):
+        p.params.vertices[0][0] = 5.0
+    with pytest.raises(TypeError):
+        p.params.vertices[0] = (0.0, 0.0, 0.0)
+    with pytest.raises(Exception):
+        p.params.volume = 2.0
+    assert p.to_spec()["vertices"] == [[float(c) for c in v] for v in IRREGULAR]

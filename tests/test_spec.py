@@ -318,3 +318,181 @@ def test_fuzz_random_data(data):
 @given(mutated_specs())
 def test_fuzz_mutated_specs(data):
     _only_spec_errors(data)
+
+
+# --------------------------------------------------------------------------- nested plugin entries
+RAMP = {"seed": 1, "grains": [{"shape": {"kind": "cube"}, "count": 8}], "stress": {"pressure": 1e-3},
+        "protocol": {"kind": "shear-ramp", "steps": 2}}
+
+
+@pytest.mark.parametrize("protocol", ["shear-ramp", "oscillatory-shear"])
+def test_nested_plugin_entry_validated_up_front(protocol):
+    """A shear protocol's ``shear_cell`` is a cell entry, checked when the spec is (it used to
+    be a plain dict, refused only when the first shear stage started, after the jam)."""
+    def with_cell(cell):
+        return mutated(RAMP, lambda d: d.update(protocol={"kind": protocol, "shear_cell": cell}))
+
+    msg = spec_error(with_cell({"kind": "no-such-cell", "bogus": 1}))
+    assert _located(msg, "protocol") and "shear_cell" in msg and "'no-such-cell'" in msg
+    for name in registry.available("cells"):
+        assert name in msg
+    msg = spec_error(with_cell({"kind": "fixed-shape", "bogus": 1}))
+    assert "shear_cell" in msg and "bogus" in msg
+    msg = spec_error(with_cell({"kind": "variable", "rebase_strain": -1}))
+    assert "shear_cell" in msg and "rebase_strain" in msg
+    msg = spec_error(with_cell("variable"))
+    assert "shear_cell" in msg and "with a 'kind' naming a cell, got str 'variable'" in msg
+    assert RunSpec.from_data(with_cell({"kind": "fixed-shape"})).protocol["shear_cell"]["kind"] == "fixed-shape"
+
+
+def test_nested_plugin_entry_refused_by_granular_validate(tmp_path):
+    from conftest import run_cli
+
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps(mutated(RAMP, lambda d: d["protocol"].update(
+        shear_cell={"kind": "no-such-cell", "bogus": 1}))))
+    proc = run_cli("validate", str(bad), check_rc=2, timeout=120)
+    assert "shear_cell" in proc.stderr and "no-such-cell" in proc.stderr
+
+
+def test_nested_plugin_entry_refused_in_sweep_points():
+    from granular.sweep.spec import load_sweep
+
+    sweep = {"base": RAMP, "axes": {"protocol.shear_cell": [{"kind": "variable"}, {"kind": "no-such-cell"}]}}
+    with pytest.raises(SpecError) as info:
+        load_sweep(sweep)
+    msg = str(info.value)
+    assert "point 1" in msg and "shear_cell" in msg and "no-such-cell" in msg and "point 0" not in msg
+
+
+def test_nested_plugin_entry_normalized_and_round_trips():
+    cell_defaults = registry.load("cells", "variable").Params().model_dump(mode="json")
+    spec = RunSpec.from_data(RAMP)
+    assert spec.protocol["shear_cell"] == {"kind": "variable", **cell_defaults}   # default filled
+    given = RunSpec.from_data(mutated(RAMP, lambda d: d["protocol"].update(shear_cell={"kind": "variable"})))
+    assert given == spec
+    text = spec.to_json()
+    again = RunSpec.from_data(json.loads(text))
+    assert again == spec and again.to_json() == text
+    # the protocol object holds the same normalized entry and writes it back
+    proto = registry.create("protocols", spec.protocol)
+    assert proto.to_spec() == spec.protocol
+    # and it is part of what the run uses
+    assert spec.plugin_entries().count(("cells", {"kind": "variable", **cell_defaults})) == 2
+
+
+def test_nested_plugin_entry_in_schema():
+    from granular.spec import run_spec_schema
+
+    schema = run_spec_schema()
+    ramp = next(o for o in schema["$defs"]["ProtocolEntry"]["oneOf"]
+                if o["properties"]["kind"] == {"const": "shear-ramp"})
+    field = ramp["properties"]["shear_cell"]
+    assert field["$ref"] == "#/$defs/CellEntry"
+    assert field["description"] == "Cell strategy during the shear steps."
+    # no plugin-entry marker is left anywhere, every reference resolves
+    text = json.dumps(schema)
+    assert "x-granular-role" not in text
+    for ref in set(__import__("re").findall(r'"\$ref": "#/\$defs/([^"]+)"', text)):
+        assert ref in schema["$defs"], ref
+    props = schema["properties"]
+    assert props["cell"]["$ref"] == "#/$defs/CellEntry" and props["potential"]["$ref"] == "#/$defs/PotentialEntry"
+    assert props["analyses"]["items"] == {"$ref": "#/$defs/AnalysisEntry"}
+    assert schema["$defs"]["GrainSpec"]["properties"]["shape"] == {"$ref": "#/$defs/ShapeEntry"}
+
+
+def test_plugin_field_usable_by_any_plugin():
+    """The field type a plugin's own Params can use for an entry of another role."""
+    from pydantic import Field, ValidationError
+
+    from granular._plugin import Parameters, PluginField, nested_entries, plugin_fields
+
+    class Params(Parameters):
+        optimizer: PluginField("optimizers") = Field(default_factory=lambda: {"kind": "fire"},
+                                                     validate_default=True)
+        extra: list[PluginField("analyses")] = []
+        maybe: PluginField("cells") | None = None
+
+    p = Params()
+    assert p.optimizer == {"kind": "fire", **registry.load("optimizers", "fire").Params().model_dump(mode="json")}
+    assert plugin_fields(Params) == {"optimizer": ("optimizers", False), "extra": ("analyses", True),
+                                     "maybe": ("cells", False)}
+    assert Params(extra=[{"kind": "stress"}], maybe={"kind": "fixed"}).extra == [{"kind": "stress"}]
+    with pytest.raises(ValidationError, match="unknown optimizer 'nope'"):
+        Params(optimizer={"kind": "nope"})
+    with pytest.raises(registry.RegistryError, match="roles are"):
+        PluginField("optimiser")
+    assert nested_entries("protocols", RunSpec.from_data(RAMP).protocol) == [
+        ("cells", RunSpec.from_data(RAMP).protocol["shear_cell"])]
+
+
+# --------------------------------------------------------------------------- each object built once
+TWO_SPECIES = {"seed": 4, "grains": [{"shape": {"kind": "tetrahedron"}, "count": 3},
+                                     {"shape": {"kind": "octahedral", "s": 0.3}, "count": 2}],
+               "stress": {"pressure": 1e-3}}
+
+
+@pytest.fixture
+def hull_count(monkeypatch):
+    """Number of convex hulls built (calls of the polyhedron hull builder)."""
+    from granular.shapes import polyhedron
+
+    calls = []
+    real = polyhedron._hull_faces
+
+    def counting(*args, **kwargs):
+        calls.append(1)
+        return real(*args, **kwargs)
+    monkeypatch.setattr(polyhedron, "_hull_faces", counting)
+    return calls
+
+
+def test_spec_builds_each_shape_once(hull_count):
+    spec = RunSpec.from_data(TWO_SPECIES)
+    assert len(hull_count) == 2                      # validation built one shape per species
+    shapes = spec.shapes
+    assert [s.kind for s in shapes] == ["tetrahedron", "octahedral"]
+    assert all(a is b for a, b in zip(shapes, spec.shapes))
+    assert len(hull_count) == 2
+    # copies share them; a changed species is rebuilt (and only that copy sees it)
+    copy_ = spec.model_copy(deep=True)
+    assert all(a is b for a, b in zip(copy_.shapes, shapes)) and copy_ == spec
+    changed = spec.model_copy(deep=True)
+    changed.grains[1].shape = {"kind": "cube", "volume": 1.0}
+    assert [s.kind for s in changed.shapes] == ["tetrahedron", "cube"]
+    assert spec.shapes[1] is shapes[1]
+    assert RunSpec.from_data(spec.model_dump(mode="json")) == spec
+
+
+def test_run_builds_each_shape_once(hull_count):
+    """RunSpec.from_data + building the run construct each shape (its hull) once: the builder
+    takes the spec's shapes (it used to build every hull a second time)."""
+    from granular.simulation import Simulation
+
+    spec = RunSpec.from_data(TWO_SPECIES)
+    sim = Simulation(spec)
+    assert len(hull_count) == 2
+    assert all(a is b for a, b in zip(sim.shapes, spec.shapes))
+
+
+def test_shared_shapes_are_immutable():
+    spec = RunSpec.from_data(mutated(TWO_SPECIES, lambda d: d["grains"].append(
+        {"shape": {"kind": "polyhedron", "vertices": [[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]]}, "count": 1})))
+    for shape in spec.shapes:
+        with pytest.raises(Exception):
+            shape.params.volume = 2.0                            # frozen parameters
+        for name in ("vertices", "face_normals", "face_offsets", "face_areas", "edges", "inertia"):
+            assert not getattr(shape, name).flags.writeable, name
+        for face in shape.faces:
+            assert not face.flags.writeable
+    poly = spec.shapes[2]
+    assert isinstance(poly.params.vertices, tuple) and isinstance(poly.params.vertices[0], tuple)
+    assert poly.to_spec()["vertices"] == [[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]]
+
+
+def test_built_shapes_not_pickled():
+    import pickle
+
+    spec = RunSpec.from_data(TWO_SPECIES)
+    again = pickle.loads(pickle.dumps(spec))
+    assert again == spec and [s.params for s in again.shapes] == [s.params for s in spec.shapes]
