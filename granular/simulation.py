@@ -1,7 +1,12 @@
-"""Build a run from a spec and carry it out: stages, history, checkpoints, summary."""
+"""Build a run from a validated spec: every object it names, made once.
+
+:class:`Simulation` only builds — shapes, the potential, the cell strategy, optimizer,
+broad phase, protocol, analyses, the initial state and each stage's
+:class:`~granular.enthalpy.EnthalpyProblem`.  Carrying the run out is the run loop's
+(:mod:`granular.loop`); what it returns is typed in :mod:`granular.results`.
+"""
 from __future__ import annotations
 
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
@@ -9,38 +14,9 @@ import numpy as np
 
 from . import registry
 from .enthalpy import EnthalpyProblem, StepLimits, Tolerances
+from .results import HISTORY_COLUMNS, RunResult  # noqa: F401  (re-exported: older imports)
 from .spec import FileStart, RunSpec
 from .state import State
-
-#: Columns of the recorded history, in order.
-HISTORY_COLUMNS = ("stage", "iteration", "evaluations", "wall_time_s", "enthalpy", "energy", "density",
-                   "p_int", "pressure_ratio", "max_shear_ratio", "force", "torque", "stress",
-                   "n_contacts")
-
-
-@dataclass
-class RunResult:
-    """What a run returns.
-
-    Attributes
-    ----------
-    state : State
-        Final configuration (lattice coordinates wrapped into [0, 1)).
-    history : dict[str, ndarray]
-        Convergence history, one array per column of :data:`HISTORY_COLUMNS`.
-    summary : dict
-        Final figures (the keys of ``granular run --json``).
-    stages : list[dict]
-        Per-stage summaries (one for a hydrostatic run).
-    spec : RunSpec
-    """
-
-    state: State
-    history: dict
-    summary: dict
-    stages: list
-    spec: RunSpec
-    analysis: dict = field(default_factory=dict)
 
 
 class Simulation:
@@ -64,6 +40,9 @@ class Simulation:
         self.protocol = registry.create("protocols", spec.protocol)
         self.analyses = [registry.create("analyses", a) for a in spec.analyses]
         self.species = np.repeat(np.arange(len(spec.grains)), [g.count for g in spec.grains])
+        #: The potential bound once to the run's shapes and species (immutable, shared by
+        #: every stage, summary and analysis).
+        self.evaluator = self.potential.bind(self.shapes, self.species)
 
     # -- provenance ---------------------------------------------------------
     def provenance(self) -> dict:
@@ -129,75 +108,22 @@ class Simulation:
         """The enthalpy problem of one stage (``cell``: a cell entry overriding the spec's)."""
         lim, conv = self.spec.limits, self.spec.convergence
         strategy = self.cell if cell is None else registry.create("cells", cell)
-        return EnthalpyProblem(state, self.potential, self.broad_phase, strategy, pressure, deviatoric,
+        return EnthalpyProblem(state, self.evaluator, self.broad_phase, strategy, pressure, deviatoric,
                                limits=StepLimits(lim.displacement, lim.rotation, lim.strain),
                                tolerances=Tolerances(conv.force, conv.stress))
 
     # -- running -------------------------------------------------------------
     def run(self, out: str | Path | None = None, progress: bool | Callable = False,
             resume: bool = False) -> RunResult:
-        """Carry out the protocol; write ``out`` (HDF5) with checkpoints if given."""
-        from .runner import execute
+        """Carry out the protocol (:class:`granular.loop.Run`); write ``out`` (HDF5) with
+        checkpoints if given."""
+        from .loop import Run
 
-        return execute(self, out=out, progress=progress, resume=resume)
+        return Run(self, out=out, progress=progress, resume=resume).run()
 
-    def stage_summary(self, problem: EnthalpyProblem, x: np.ndarray, result) -> dict:
-        res = problem.residuals(x)
-        state = problem.state(x)
-        depth = 0.0  # no contacts: no overlap
-        z_mean = 0.0
-        n_rattlers = 0
-        try:
-            c = self.potential.contacts(state.positions, state.orientations, state.cell,
-                                        *_pairs(problem, state))
-            if len(c.i):
-                depth = float(np.mean(c.overlap if c.depth is None else c.depth))
-            z = np.bincount(np.concatenate([c.i, c.j]), minlength=state.n_grains)
-            zmin = 7 if state.oriented.any() else 4
-            n_rattlers, z_mean = _rattlers(z, c, state.n_grains, zmin)
-        except NotImplementedError:
-            pass
-        return {
-            "converged": bool(result.converged), "message": result.message,
-            "iterations": int(result.iterations), "evaluations": int(result.evaluations),
-            "density": res["density"], "pressure_ext": problem.pressure,
-            "pressure_ratio": res["pressure_ratio"], "max_shear_ratio": res["max_shear_ratio"],
-            "force_residual": res["force"], "torque_residual": res["torque"],
-            "stress_residual": res["stress"], "enthalpy": res["enthalpy"], "energy": res["energy"],
-            "n_contacts": res["n_contacts"], "mean_contact_depth": depth,
-            "contact_number": z_mean, "n_rattlers": int(n_rattlers),
-            "cell": state.transformed(problem.frame_rotation, problem.basis).cell.tolist(),  # caller's frame
-            "stress_int": problem.internal_stress(x).tolist(),  # same frame
-            "cell_width_ratio": _cell_width_ratio(state.cell, problem.radii),
-        }
+    def analyze(self, state: State, stage) -> dict:
+        """The spec's analyses of ``state`` under ``stage``'s external stress, by kind."""
+        from .analyses.base import AnalysisInput
 
-
-def _cell_width_ratio(h, radii) -> float:
-    """The cell's thinnest width (the least distance between opposite faces) over the largest
-    grain's interaction diameter; below 1 a grain can touch its own image."""
-    from .broadphase.base import perpendicular_widths
-
-    return float(perpendicular_widths(h).min() / (2.0 * float(np.max(radii))))
-
-
-def _pairs(problem, state):
-    """All pairs within interaction range (no skin) of ``state``, from the problem's broad phase."""
-    pl = problem.verlet.broad_phase.pairs(state.fractional, state.cell, problem.radii, 0.0)
-    return pl.i, pl.j, pl.shift
-
-
-def _rattlers(z, contacts, n, zmin=4):
-    """Remove rattlers iteratively (fewer than ``zmin`` contacts: d+1 = 4 for spheres,
-    7 for grains with orientations); mean Z of the rest."""
-    alive = np.ones(n, dtype=bool)
-    i, j = contacts.i, contacts.j
-    while True:
-        keep = alive[i] & alive[j]
-        zc = np.bincount(np.concatenate([i[keep], j[keep]]), minlength=n)
-        new = alive & (zc >= zmin)
-        if np.array_equal(new, alive):
-            break
-        alive = new
-    nr = int(n - alive.sum())
-    zmean = float(zc[alive].mean()) if alive.any() else 0.0
-    return nr, zmean
+        data = AnalysisInput(state, self.evaluator, stage.pressure, np.asarray(stage.deviatoric))
+        return {a.kind: a.compute(data) for a in self.analyses}

@@ -10,8 +10,8 @@ import time
 import numpy as np
 import pytest
 
-from granular.runner import SUMMARY_KEYS
-from granular.simulation import HISTORY_COLUMNS
+from granular.results import SUMMARY_KEYS
+from granular.results import HISTORY_COLUMNS
 
 from conftest import EXAMPLES, last_json_line, run_cli, sphere_spec, write_json
 

@@ -11,7 +11,7 @@ import time
 import numpy as np
 import pytest
 
-from granular.runner import SUMMARY_KEYS
+from granular.results import SUMMARY_KEYS
 
 from conftest import EXAMPLES, granular_cmd, last_json_line, run_cli, sphere_spec, write_json
 

@@ -8,10 +8,9 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-_SUFFIX = {".gsd": "gsd", ".xyz": "xyz", ".extxyz": "xyz"}
+from .figures import FIGURES  # the figures of ``granular plot`` (drawn by .plot)
 
-#: The figures of ``granular plot`` (drawn by :mod:`granular.export.plot`).
-FIGURES = ("history", "rdf", "shear", "ladder", "angles", "all")
+_SUFFIX = {".gsd": "gsd", ".xyz": "xyz", ".extxyz": "xyz"}
 
 
 def cmd_export(args) -> int:

@@ -28,7 +28,7 @@ from typing import Callable
 
 import numpy as np
 
-from .cli import FIGURES as KINDS  # noqa: E402  (one list for the CLI and the plotter)
+from .figures import FIGURES as KINDS  # noqa: E402  (one list for the CLI and the plotter)
 
 
 def _pyplot():
@@ -76,14 +76,14 @@ def _draw(data, path, out, kind) -> dict:
 
 
 def save_figure(fig, out: str | Path, **kwargs) -> Path:
-    """``fig.savefig`` written atomically (temporary file + rename); the format follows
+    """``fig.savefig`` written atomically (:func:`granular.io.atomic.atomic_path`); the format follows
     the suffix of ``out`` (PNG, PDF, SVG, …; none: ``.png`` is added).  Returns the path."""
-    from .gsd import _atomic
+    from ..io.atomic import atomic_path
 
     out = Path(out)
     if not out.suffix:
         out = out.with_suffix(".png")  # what savefig itself does with a bare name
-    with _atomic(out) as tmp:
+    with atomic_path(out) as tmp:
         fig.savefig(tmp, format=out.suffix.lstrip(".").lower(), **kwargs)
     return out
 

@@ -25,7 +25,6 @@ moment) sees either the previous complete file or the new one.
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import numpy as np
@@ -49,19 +48,20 @@ def _attr(v):
 
 
 def check_writable(path: str | Path) -> Path:
-    """Fail early (before any computing) if ``path`` cannot be written."""
+    """Fail early (before any computing) if ``path`` cannot be written.
+
+    Refuses what :func:`granular.io.atomic.atomic_path` would refuse (a
+    symbolic link, a folder, a missing folder) and probes the folder with an
+    exclusively created, unpredictably named temporary file."""
+    from .atomic import UnsafeTargetError, probe_writable
+
     path = Path(path)
-    folder = path.parent if str(path.parent) else Path(".")
-    if not folder.is_dir():
-        raise RunFileError(f"{path}: folder {folder} does not exist")
-    if path.exists() and path.is_dir():
-        raise RunFileError(f"{path}: is a folder")
-    probe = folder / f".{path.name}.probe-{os.getpid()}"
     try:
-        with open(probe, "wb") as fh:
-            fh.write(b"")
-        probe.unlink()
+        probe_writable(path)
+    except (UnsafeTargetError, FileNotFoundError) as exc:
+        raise RunFileError(f"{path}: {exc.strerror}") from None
     except OSError as exc:
+        folder = path.parent if str(path.parent) else Path(".")
         raise RunFileError(f"{path}: cannot write to {folder}: {exc.strerror}") from None
     return path
 
@@ -69,12 +69,14 @@ def check_writable(path: str | Path) -> Path:
 def write_run(path: str | Path, *, spec_json: str, state, history: dict, summary: dict,
               provenance: dict, stages: list, complete: bool, checkpoint: dict | None = None,
               analysis: dict | None = None, stage_states: list | None = None) -> None:
-    """Write a run file atomically (temporary file + fsync + rename)."""
+    """Write a run file atomically (:func:`granular.io.atomic.atomic_path`: exclusive
+    temporary, fsync, rename, folder fsync; an existing file keeps its mode)."""
     import h5py
 
+    from .atomic import atomic_path
+
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
+    with atomic_path(path) as tmp:
         with h5py.File(tmp, "w") as f:
             f.attrs["format"] = FORMAT
             f.attrs["format_version"] = FORMAT_VERSION
@@ -110,18 +112,6 @@ def write_run(path: str | Path, *, spec_json: str, state, history: dict, summary
             if analysis:
                 _write_tree(f.create_group("analysis"), analysis)
             f.flush()
-        with open(tmp, "rb") as fh:
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-        try:
-            dfd = os.open(path.parent if str(path.parent) else ".", os.O_RDONLY)
-            os.fsync(dfd)
-            os.close(dfd)
-        except OSError:
-            pass
-    finally:
-        if tmp.exists():
-            tmp.unlink()
 
 
 def _write_state(g, state):
@@ -188,9 +178,17 @@ def open_run(path: str | Path):
 
 
 def read_run(path: str | Path) -> dict:
-    """Everything in a run file as plain Python/NumPy values."""
+    """Everything in a run file as plain Python/NumPy values (a group hides a root
+    attribute of the same name, such as the summary's ``stages`` count: read the
+    summary with :func:`read_attributes`)."""
     with open_run(path) as f:
         return _read_tree(f)
+
+
+def read_attributes(path: str | Path) -> dict:
+    """The root attributes of a run file (the summary figures, ``spec``, ``complete``, …)."""
+    with open_run(path) as f:
+        return {k: _parse(v) for k, v in f.attrs.items()}
 
 
 def read_state(path: str | Path, shapes: list | None = None):

@@ -9,10 +9,12 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import numpy as np
 
 from .._plugin import Plugin
+from ..results import ProtocolSummary, StageMeasures
 
 
 @dataclass
@@ -36,7 +38,19 @@ class Stage:
 
 
 class Protocol(Plugin, ABC):
-    """A schedule of minimizations and the summary of their results."""
+    """A schedule of minimizations and the summary of their results.
+
+    A protocol declares the figures it reports the way it declares its parameters:
+    ``Summary`` (a :class:`~granular.results.ProtocolSummary`) for the run and
+    ``Measures`` (a :class:`~granular.results.StageMeasures`) for what it measures after
+    each stage.  The run file stores them and reads them back whole.
+
+    The ``stage_results`` the methods receive are :class:`~granular.results.StageResult`
+    values (readable by key, as ``r["density"]``).
+    """
+
+    Summary: ClassVar[type[ProtocolSummary]] = ProtocolSummary
+    Measures: ClassVar[type[StageMeasures]] = StageMeasures
 
     @abstractmethod
     def stages(self, pressure: float, deviatoric: np.ndarray) -> list[Stage]:
@@ -47,22 +61,22 @@ class Protocol(Plugin, ABC):
     #: CPU cost of a stage after the first relative to the first (for sweep estimates).
     stage_cost: float = 1.0
 
-    def summarize(self, stage_results: list[dict]) -> dict:
-        """Protocol-level figures from the per-stage summaries (default: none)."""
-        return {}
+    def summarize(self, stage_results: list) -> ProtocolSummary:
+        """Protocol-level figures from the stage results (default: none)."""
+        return self.Summary()
 
-    def resolve(self, index: int, stage: Stage, stage_results: list[dict]) -> Stage:
+    def resolve(self, index: int, stage: Stage, stage_results: list) -> Stage:
         """The stage to run at ``index``, given the results of the stages before it (a
         stress referred to the jammed state, say); default: ``stage`` as scheduled.  Must
         depend only on ``stage_results``, so that a resumed run repeats it."""
         return stage
 
-    def stage_measures(self, previous, current) -> dict:
+    def stage_measures(self, previous, current) -> StageMeasures:
         """Scalars comparing a stage's final state with the previous stage's (both
         :class:`~granular.state.State` in the run's frame and basis), stored in the
-        stage summary; default: none."""
-        return {}
+        stage result; default: none."""
+        return self.Measures()
 
-    def should_stop(self, stage_results: list[dict]) -> str | None:
+    def should_stop(self, stage_results: list) -> str | None:
         """A reason to end the schedule early (e.g. the packing flowed), or ``None``."""
         return None

@@ -5,6 +5,7 @@ import numpy as np
 from pydantic import Field
 
 from .._plugin import Parameters
+from ..results import ProtocolSummary
 from .base import Protocol, Stage
 
 
@@ -12,6 +13,15 @@ class LadderParams(Parameters):
     factor: float = Field(0.5, gt=0, lt=1, description="Each step multiplies the pressure by this.")
     steps: int = Field(6, ge=2, description="Number of pressures below the first.")
     fit_points: int = Field(4, ge=2, description="Lowest-pressure points used in the fit.")
+
+
+class LadderSummary(ProtocolSummary):
+    """The extrapolated jamming density (``None`` with fewer than two converged stages)."""
+
+    jamming_density: float | None = Field(None, description="Intercept φ_J of φ(δ̄) at δ̄ = 0.")
+    jamming_density_error: float | None = Field(None, description="Standard error of the intercept.")
+    fit_slope: float | None = Field(None, description="dφ/dδ̄ of the fit.")
+    fit_points: int | None = Field(None, description="Stages in the fit.")
 
 
 class PressureLadder(Protocol):
@@ -25,6 +35,7 @@ class PressureLadder(Protocol):
     """
 
     Params = LadderParams
+    Summary = LadderSummary
 
     def stages(self, pressure, deviatoric):
         out = [Stage("jam", pressure, deviatoric)]
@@ -39,7 +50,7 @@ class PressureLadder(Protocol):
                if r.get("converged") and np.isfinite(r.get("mean_contact_depth", np.nan))]
         pts = pts[-self.params.fit_points:]
         if len(pts) < 2:
-            return {"jamming_density": None, "jamming_density_error": None}
+            return LadderSummary()
         x, y = np.array(pts).T
         A = np.vstack([np.ones_like(x), x]).T
         coef, res, *_ = np.linalg.lstsq(A, y, rcond=None)
@@ -47,5 +58,6 @@ class PressureLadder(Protocol):
         resid = y - A @ coef
         s2 = float(resid @ resid) / dof
         cov = s2 * np.linalg.inv(A.T @ A)
-        return {"jamming_density": float(coef[0]), "jamming_density_error": float(np.sqrt(cov[0, 0])),
-                "fit_slope": float(coef[1]), "fit_points": len(x)}
+        return LadderSummary(jamming_density=float(coef[0]),
+                             jamming_density_error=float(np.sqrt(cov[0, 0])),
+                             fit_slope=float(coef[1]), fit_points=len(x))

@@ -35,7 +35,8 @@ from typing import Literal
 import numpy as np
 from pydantic import Field
 
-from .._plugin import Parameters
+from .._plugin import Parameters, PluginField
+from ..results import ProtocolSummary, StageMeasures
 from .base import Protocol, Stage
 
 _COMPONENTS = {"xy": (0, 1), "xz": (0, 2), "yz": (1, 2)}
@@ -245,10 +246,37 @@ def contraction_onset(stress, volumetric, moved=None, relative=0.01):
     return None
 
 
+class RearrangementMeasures(StageMeasures):
+    """What a shear step measures against the previous step (see :func:`rearrangement`)."""
+
+    nonaffine_rms: float = Field(description="RMS non-affine displacement over (V/N)^(1/3).")
+    nonaffine_max: float = Field(description="Largest non-affine displacement over (V/N)^(1/3).")
+    rotation_rms: float = Field(description="RMS rotation of the grains with orientations (rad).")
+
+
+class ShearSummary(ProtocolSummary):
+    """The figures of a shear path (stresses over p; steps 1-based, −1 for none)."""
+
+    shear_steps: int = Field(0, description="Shear steps run after the jam.")
+    shear_stress: list[float] | None = Field(None, description="Δτ after each step.")
+    shear_strain: list[float] | None = Field(None, description="ε_ab after each step.")
+    volumetric_strain: list[float] | None = Field(None, description="V/V0 − 1 after each step.")
+    nonaffine_rms: list[float] | None = Field(None, description="Non-affine displacement of each step.")
+    shear_modulus: float | None = Field(None, description="Median −dΔτ/dε before yield.")
+    shear_modulus_after_yield: float | None = Field(None, description="Median −dΔτ/dε after yield.")
+    yield_step: int | None = None
+    yield_stress_ratio: float | None = None
+    largest_rearrangement_step: int | None = None
+    largest_rearrangement_stress_ratio: float | None = None
+    largest_rearrangement_ratio: float | None = None
+    contraction_step: int | None = None
+    contraction_stress_ratio: float | None = None
+
+
 class ShearParams(Parameters):
     component: str = Field("xy", pattern="^(xy|xz|yz)$", description="Shear component varied.")
-    shear_cell: dict = Field(default_factory=lambda: {"kind": "variable"},
-                             description="Cell strategy during the shear steps.")
+    shear_cell: PluginField("cells") = Field(default_factory=lambda: {"kind": "variable"}, validate_default=True,
+                                             description="Cell strategy during the shear steps.")
     yield_factor: float = Field(5.0, gt=1, description="Yield: the first step whose non-affine "
                                 "displacement per unit stress step exceeds this many times the "
                                 "median over the path's steps.")
@@ -273,6 +301,8 @@ class OscillatoryShear(Protocol):
     loop, differential shear modulus ``G = ∂Δτ/∂ε`` and yield detection (paper Fig. 4)."""
 
     Params = OscillatoryParams
+    Summary = ShearSummary
+    Measures = RearrangementMeasures
     analyses_every_stage = True
     stage_cost = 0.2  # a small stress step from an equilibrium
 
@@ -292,7 +322,7 @@ class OscillatoryShear(Protocol):
         return _shear_summary(self, stage_results)
 
     def stage_measures(self, previous, current):
-        return rearrangement(previous, current)
+        return RearrangementMeasures(**rearrangement(previous, current))
 
     def resolve(self, index, stage, stage_results):
         return _refer_to_jammed(self, index, stage, stage_results)
@@ -314,6 +344,8 @@ class ShearRamp(Protocol):
     converge or the shear strain exceeds ``flow_strain``."""
 
     Params = RampParams
+    Summary = ShearSummary
+    Measures = RearrangementMeasures
     analyses_every_stage = True
     stage_cost = 0.2  # a small stress step from an equilibrium
 
@@ -331,7 +363,7 @@ class ShearRamp(Protocol):
         return _shear_summary(self, stage_results)
 
     def stage_measures(self, previous, current):
-        return rearrangement(previous, current)
+        return RearrangementMeasures(**rearrangement(previous, current))
 
     def resolve(self, index, stage, stage_results):
         return _refer_to_jammed(self, index, stage, stage_results)
@@ -371,7 +403,7 @@ def _flowed(proto, results):
 
 def _shear_summary(proto, results):
     if len(results) < 2:
-        return {"shear_steps": 0}
+        return ShearSummary(shear_steps=0)
     eps, vol = strain_path(results, proto.params.component)
     dtau = np.array(proto._dtau[1:len(results)])
     n_load = len(dtau) if not isinstance(proto, ShearRamp) else min(len(dtau), proto.params.steps)
@@ -379,4 +411,4 @@ def _shear_summary(proto, results):
            "volumetric_strain": vol.tolist(),
            "nonaffine_rms": [r.get("nonaffine_rms", np.nan) for r in results[1:]]}
     out.update(_events_of_stages(results, dtau, eps, vol, proto.params.yield_factor, n_load))
-    return out
+    return ShearSummary(**out)

@@ -94,13 +94,11 @@ def _clean_temporaries(path: Path) -> None:
 
 
 def _write_atomic(path: Path, write) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:6]}")
-    try:
+    """``write(tmp)`` then ``tmp`` replaces ``path`` (:func:`granular.io.atomic.atomic_path`)."""
+    from ..io.atomic import atomic_path
+
+    with atomic_path(path) as tmp:
         write(tmp)
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
 
 
 # --------------------------------------------------------------------------- the task
@@ -238,7 +236,7 @@ def summary_table(spec, out, write: bool = True):
 
 
 def _table(points: list[Point], out: Path, write: bool = True):
-    from ..runner import SUMMARY_KEYS
+    from ..results import SUMMARY_KEYS
 
     rows = []
     for p in points:

@@ -1,0 +1,212 @@
+"""Recording a run: the typed result of each stage, the run summary, the run file.
+
+The run loop (:mod:`granular.loop`) calls these; nothing here drives a minimization.
+:class:`RunFile` writes every checkpoint and the final file through one door and reads a
+finished file back as the same typed values (:func:`read_result`).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .io import hdf5
+from .results import HISTORY_COLUMNS, ProtocolSummary, RunResult, RunSummary, StageResult
+from .state import State
+
+
+# --------------------------------------------------------------------------- stages
+def stage_result(problem, x: np.ndarray, result, *, label: str, deviatoric_ext, measures=None,
+                 analysis=None, message: str | None = None) -> StageResult:
+    """The :class:`StageResult` of a minimization that ended at ``x``.
+
+    Parameters
+    ----------
+    problem : EnthalpyProblem
+    x : ndarray
+        The final flat vector.
+    result : OptimizeResult
+    label : str
+        The stage's name.
+    deviatoric_ext : array (3, 3)
+        The stage's external deviatoric stress (caller's frame).
+    measures : StageMeasures, optional
+        The protocol's measures against the previous stage.
+    analysis : dict, optional
+        Scalars of the analyses run after the stage (``"kind.figure"``).
+    message : str, optional
+        Overrides the optimizer's message (a stop reason).
+    """
+    from .contacts import default_min_contacts, rattlers, state_contacts
+
+    res = problem.residuals(x)
+    state = problem.state(x)
+    depth = 0.0  # no contacts: no overlap
+    z_mean = 0.0
+    n_rattlers = 0
+    try:
+        c = state_contacts(state, problem.potential, problem.verlet.broad_phase)
+        if len(c.i):
+            depth = float(np.mean(c.overlap if c.depth is None else c.depth))
+        rat = rattlers(state.n_grains, c, default_min_contacts(state))
+        n_rattlers, z_mean = rat.n_rattlers, rat.contact_number
+    except NotImplementedError:
+        pass
+    return StageResult(
+        label=label, converged=bool(result.converged),
+        message=str(result.message if message is None else message),
+        iterations=int(result.iterations), evaluations=int(result.evaluations),
+        density=res["density"], pressure_ext=problem.pressure,
+        deviatoric_ext=np.asarray(deviatoric_ext, dtype=float).tolist(),
+        pressure_ratio=res["pressure_ratio"], max_shear_ratio=res["max_shear_ratio"],
+        force_residual=res["force"], torque_residual=res["torque"], stress_residual=res["stress"],
+        enthalpy=res["enthalpy"], energy=res["energy"], n_contacts=res["n_contacts"],
+        mean_contact_depth=depth, contact_number=z_mean, n_rattlers=int(n_rattlers),
+        cell=state.transformed(problem.frame_rotation, problem.basis).cell.tolist(),  # caller's frame
+        stress_int=problem.internal_stress(x).tolist(),  # same frame
+        cell_width_ratio=cell_width_ratio(state.cell, problem.radii),
+        measures={} if measures is None else measures.to_dict(),
+        analysis=dict(analysis or {}))
+
+
+def cell_width_ratio(h, radii) -> float:
+    """The cell's thinnest width (the least distance between opposite faces) over the largest
+    grain's interaction diameter; below 1 a grain can touch its own image."""
+    from .broadphase.base import perpendicular_widths
+
+    return float(perpendicular_widths(h).min() / (2.0 * float(np.max(radii))))
+
+
+def analysis_scalars(results: dict) -> dict:
+    """The scalar figures of analysis results, keyed ``"kind.figure"`` (for stage results)."""
+    out = {}
+    for kind, res in results.items():
+        for key, val in res.items():
+            if isinstance(val, (bool, int, float, np.integer, np.floating)):
+                out[f"{kind}.{key}"] = val.item() if isinstance(val, np.generic) else val
+    return out
+
+
+# --------------------------------------------------------------------------- the run
+@dataclass
+class Totals:
+    """Counts over all stages so far (a resumed run starts from the checkpoint's)."""
+
+    iterations: int = 0
+    evaluations: int = 0
+    wall: float = 0.0
+
+
+def run_summary(n_grains: int, spec, done: list[StageResult], totals: Totals, elapsed: float,
+                protocol: ProtocolSummary | None = None, outcome: str | None = None,
+                stopped: bool = False) -> RunSummary:
+    """The :class:`RunSummary` of the stages ``done`` (the last stage's figures, the totals,
+    the protocol's figures and the outcome)."""
+    last = done[-1] if done else None
+    get = (lambda k, d=None: d) if last is None else (lambda k, d=None: getattr(last, k))  # noqa: E731
+    nan = float("nan")
+    s = dict(n_grains=int(n_grains), density=get("density", nan),
+             pressure_ext=get("pressure_ext", spec.stress.pressure),
+             pressure_ratio=get("pressure_ratio", nan), max_shear_ratio=get("max_shear_ratio", nan),
+             iterations=int(totals.iterations), evaluations=int(totals.evaluations),
+             wall_time_s=float(elapsed),
+             converged=bool(done) and all(d.converged for d in done) and not stopped,
+             stages=len(done), outcome=outcome)
+    if last is not None:
+        for key in ("force_residual", "torque_residual", "stress_residual", "enthalpy", "energy",
+                    "n_contacts", "contact_number", "n_rattlers", "mean_contact_depth", "message",
+                    "cell_width_ratio"):
+            s[key] = getattr(last, key)
+        if last.cell_width_ratio < 1.0:
+            s["warning"] = (f"the cell's thinnest width is {last.cell_width_ratio:.2f} × the largest "
+                            "grain's interaction diameter: a grain can touch its own periodic images, "
+                            "so the packing describes a periodic film, not bulk; use more grains")
+    for key in ("modulus", "epsilon"):
+        if key in spec.potential:
+            s[key] = spec.potential[key]
+    summary = RunSummary.model_validate(s)
+    return summary if protocol is None else summary.with_protocol(protocol)
+
+
+@dataclass
+class RunRecord:
+    """What a run has recorded so far: history columns, stage results, stage states, totals."""
+
+    history: dict = field(default_factory=lambda: {c: [] for c in HISTORY_COLUMNS})
+    stages: list = field(default_factory=list)        # StageResult
+    stage_states: list = field(default_factory=list)  # dict of arrays (or None)
+    totals: Totals = field(default_factory=Totals)
+
+    def add_row(self, row: dict) -> None:
+        for c in HISTORY_COLUMNS:
+            self.history[c].append(row[c])
+
+    def history_arrays(self) -> dict:
+        return {c: np.asarray(v) for c, v in self.history.items()}
+
+    def add_stage(self, result: StageResult, state: State) -> None:
+        self.stages.append(result)
+        self.stage_states.append({"cell_matrix": state.cell.copy(), "fractional": state.fractional.copy(),
+                                  "orientations": None if state.orientations is None
+                                  else state.orientations.copy()})
+
+    def stage_state(self, k: int, like: State) -> State | None:
+        """The final state of stage ``k`` (shapes and species of ``like``), if stored."""
+        st = self.stage_states[k] if 0 <= k < len(self.stage_states) else None
+        if st is None or "fractional" not in st:
+            return None
+        q = st.get("orientations")
+        return State(np.asarray(st["cell_matrix"], dtype=float), np.asarray(st["fractional"], dtype=float),
+                     None if q is None else np.asarray(q, dtype=float), like.species, like.shapes)
+
+
+class RunFile:
+    """The run's HDF5 file: every checkpoint and the final write go through :meth:`save`."""
+
+    def __init__(self, path, spec, provenance: dict):
+        self.path = path
+        self.spec_json = spec.model_dump_json()
+        self.provenance = provenance
+        self.last_write = time.perf_counter()
+
+    def save(self, record: RunRecord, state: State, summary: RunSummary, *, complete: bool,
+             checkpoint: dict | None = None, analysis: dict | None = None) -> None:
+        hdf5.write_run(self.path, spec_json=self.spec_json, state=state,
+                       history=record.history_arrays(), summary=summary.to_dict(),
+                       provenance=self.provenance, stages=[s.to_dict() for s in record.stages],
+                       complete=complete, checkpoint=checkpoint, analysis=analysis,
+                       stage_states=record.stage_states)
+        self.last_write = time.perf_counter()
+
+
+def read_record(data: dict) -> RunRecord:
+    """The :class:`RunRecord` stored in a run file (``data`` from :func:`hdf5.read_run`)."""
+    rec = RunRecord()
+    for k in range(len(data.get("stages", {}))):
+        st = dict(data["stages"][str(k)])
+        arrays = {key: st.pop(key) for key in ("cell_matrix", "fractional", "orientations")
+                  if isinstance(st.get(key), np.ndarray)}
+        rec.stages.append(StageResult.from_flat(st))
+        rec.stage_states.append(arrays or None)
+    for c in HISTORY_COLUMNS:
+        rec.history[c] = list(np.asarray(data.get("history", {}).get(c, [])))
+    return rec
+
+
+def read_summary(data: dict, protocol_summary: type[ProtocolSummary] = ProtocolSummary) -> RunSummary:
+    """The :class:`RunSummary` stored in a run file's root attributes."""
+    return RunSummary.from_flat(data, protocol_summary)
+
+
+def read_result(path, sim, data: dict | None = None) -> RunResult:
+    """A finished run file as the :class:`RunResult` it was written with (``sim`` the
+    built run of its spec, for the shapes and the protocol's summary model)."""
+    data = hdf5.read_run(path) if data is None else data
+    state = hdf5.read_state(path, shapes=sim.shapes)
+    rec = read_record(data)
+    summary = read_summary(hdf5.read_attributes(path), type(sim.protocol).Summary)
+    result = RunResult(state.wrapped(), rec.history_arrays(), summary, rec.stages, sim.spec)
+    result.analysis = data.get("analysis", {}) or {}
+    return result
+
