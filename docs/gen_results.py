@@ -543,7 +543,9 @@ def main(argv):
     for name, rows in data.items():
         out += [f"### `{name}` — {SWEEPS[name]}", "", f"`granular sweep {_spec_path(name)} --out {root / name} "
                 "--workers 2`", "", table(rows), ""]
-    (HERE / "results.md").write_text("\n".join(out))
+    from granular.io.atomic import atomic_write_text
+
+    atomic_write_text(HERE / "results.md", "\n".join(out))
 
 
 if __name__ == "__main__":

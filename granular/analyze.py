@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import numpy as np
@@ -10,11 +9,12 @@ import numpy as np
 
 def analyze_file(path: str | Path, names: list[str] | None = None) -> dict:
     """Run the analyses the stored spec lists (or ``names``) on the file's state and
-    write them under ``/analysis`` (atomically: copy, update, fsync, rename)."""
+    write them under ``/analysis`` (atomically, through :func:`granular.io.atomic.atomic_path`)."""
     import h5py
 
     from . import registry
     from .analyses.base import AnalysisInput
+    from .io.atomic import atomic_path
     from .io.hdf5 import _write_tree, open_run, read_run, read_state
     from .spec import RunSpec
 
@@ -38,8 +38,7 @@ def analyze_file(path: str | Path, names: list[str] | None = None) -> dict:
     tau = last.get("deviatoric_ext", spec.stress.deviatoric)
     inp = AnalysisInput(state, potential, stage_p, np.array(tau, dtype=float))
     results = {a.kind: a.compute(inp) for a in analyses}
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
+    with atomic_path(path) as tmp:
         with open_run(path) as src, h5py.File(tmp, "w") as dst:
             for k, v in src.attrs.items():
                 dst.attrs[k] = v
@@ -53,12 +52,6 @@ def analyze_file(path: str | Path, names: list[str] | None = None) -> dict:
                     if k not in results:
                         old.copy(old[k], g, name=k)
             _write_tree(g, results)
-        with open(tmp, "rb") as fh:
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
     return results
 
 

@@ -33,12 +33,12 @@ summary figures of the run, so :func:`read_gsd_state` round-trips exactly.
 """
 from __future__ import annotations
 
-import contextlib
 import json
-import os
 from pathlib import Path
 
 import numpy as np
+
+from ..io.atomic import atomic_path
 
 __all__ = ["upper_triangular", "box_from_cell", "cell_from_box", "rotate_quaternions", "type_names",
            "type_shape", "gsd_frame_data", "write_gsd", "export_gsd", "read_gsd_state",
@@ -124,22 +124,6 @@ def _diameter(shape) -> float:
     return 2.0 * float(shape.circumradius)
 
 
-@contextlib.contextmanager
-def _atomic(path: Path):
-    """Yield a temporary name next to ``path``; rename it over ``path`` on success."""
-    path = Path(path)
-    folder = path.parent if str(path.parent) else Path(".")
-    if not folder.is_dir():
-        raise OSError(f"{path}: folder {folder} does not exist")
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        yield tmp
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-
-
 # --------------------------------------------------------------------------- export
 def gsd_frame_data(state) -> dict:
     """Everything a GSD frame of ``state`` holds, in float64 (no ``gsd`` needed).
@@ -184,7 +168,7 @@ def write_gsd_frames(states, path, *, summary: dict | None = None, steps=None) -
     for k, state in enumerate(states):
         d, f = _frame(state, summary, step=k if steps is None else int(steps[k]))
         frames.append(f)
-    with _atomic(Path(path)) as tmp:
+    with atomic_path(path) as tmp:
         with gsd.hoomd.open(str(tmp), mode="w") as traj:
             for f in frames:
                 traj.append(f)

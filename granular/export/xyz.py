@@ -35,7 +35,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .gsd import _atomic, _check_frames, type_names
+from ..io.atomic import atomic_write_text
+from .gsd import _check_frames, type_names
 
 __all__ = ["write_xyz", "export_xyz", "read_xyz_state", "parse_comment"]
 
@@ -60,8 +61,7 @@ def write_xyz_frames(states, path) -> dict:
     for st in states:
         lines, names = _xyz_lines(st)
         text.append("\n".join(lines) + "\n")
-    with _atomic(Path(path)) as tmp:
-        Path(tmp).write_text("".join(text))
+    atomic_write_text(path, "".join(text))
     return {"out": str(path), "types": names, "frames": len(states)}
 
 
