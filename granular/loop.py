@@ -345,30 +345,29 @@ class Run:
         self.result = self._finish_run(state, stopped)
 
     def _minimize(self, k, stage, problem, x0, opt_state):
-        """Minimize one stage, notifying the observers after each iteration; yields the
-        :class:`Iteration` events and returns ``(OptimizeResult, stop reason or None)``."""
-        rec, conv = self.record, self.spec.convergence
-        reason = [None]
-        last = []
-
-        def notify(info):
-            rec.totals.iterations = self.base_iterations + info.iteration
-            rec.totals.evaluations = self.base_evaluations + problem.evaluations
-            ev = Iteration(k, stage.label, problem, info, rec.totals.iterations, rec.totals.evaluations,
-                           time.perf_counter() - self.t_start, rec)
-            last[:] = [ev]
-            for obs in self.observers:
-                why = obs.on_iteration(ev)
-                if why:
-                    reason[0] = why
-                    return True
-            return None
-
-        kwargs = {} if opt_state is None else {"resume": opt_state}
-        result = self.sim.optimizer.minimize(problem, x0, callback=notify,
-                                             max_iterations=conv.max_iterations, **kwargs)
-        yield from last
-        return result, reason[0]
+        """Minimize one stage, yielding an :class:`Iteration` after each optimizer iteration
+        (the observers have seen it); returns ``(OptimizeResult, stop reason or None)``."""
+        rec = self.record
+        reason = None
+        opt = self.sim.optimizer.iterate(problem, x0, max_iterations=self.spec.convergence.max_iterations,
+                                         resume=opt_state)
+        try:
+            for info in opt:
+                rec.totals.iterations = self.base_iterations + info.iteration
+                rec.totals.evaluations = self.base_evaluations + problem.evaluations
+                ev = Iteration(k, stage.label, problem, info, rec.totals.iterations,
+                               rec.totals.evaluations, time.perf_counter() - self.t_start, rec)
+                for obs in self.observers:
+                    reason = obs.on_iteration(ev)
+                    if reason:
+                        break
+                yield ev
+                if reason:
+                    opt.stop()
+            return opt.result, reason
+        finally:
+            if not opt.done:
+                opt.close()  # the consumer left irun(): free the optimizer (a worker thread)
 
     def _finish_stage(self, k, stage, problem, result, reason):
         """Record stage ``k``'s result; the stage's final state (caller's frame)."""
