@@ -32,7 +32,7 @@ class Simulation:
         if not isinstance(spec, RunSpec):
             spec = RunSpec.from_data(spec)
         self.spec = spec
-        self.shapes = [registry.create("shapes", g.shape) for g in spec.grains]
+        self.shapes = spec.shapes  # built once, while the spec was validated
         self.potential = registry.create("potentials", spec.potential)
         self.cell = registry.create("cells", spec.cell)
         self.optimizer = registry.create("optimizers", spec.optimizer)
@@ -43,6 +43,7 @@ class Simulation:
         #: The potential bound once to the run's shapes and species (immutable, shared by
         #: every stage, summary and analysis).
         self.evaluator = self.potential.bind(self.shapes, self.species)
+        self._stage_cells: dict[str, object] = {}
 
     # -- provenance ---------------------------------------------------------
     def provenance(self) -> dict:
@@ -53,17 +54,11 @@ class Simulation:
 
         from . import __version__
 
-        used = {"shapes": [g.shape["kind"] for g in self.spec.grains],
-                "potentials": [self.spec.potential["kind"]], "cells": [self.spec.cell["kind"]],
-                "optimizers": [self.spec.optimizer["kind"]], "protocols": [self.spec.protocol["kind"]],
-                "broadphases": [self.spec.broad_phase["kind"]],
-                "analyses": [a["kind"] for a in self.spec.analyses]}
         plugins = {}
-        for role, names in used.items():
-            for name in names:
-                i = registry.info(role, name)
-                plugins[f"{role}/{name}"] = {"value": i.value, "distribution": i.distribution,
-                                             "version": i.version}
+        for role, entry in self.spec.plugin_entries():  # nested entries (a shear_cell) too
+            i = registry.info(role, entry["kind"])
+            plugins[f"{role}/{entry['kind']}"] = {"value": i.value, "distribution": i.distribution,
+                                                  "version": i.version}
         return {"granular": __version__, "python": platform.python_version(), "numpy": np.__version__,
                 "scipy": scipy.__version__, "numba": numba.__version__, "plugins": plugins}
 
@@ -107,7 +102,15 @@ class Simulation:
     def problem(self, state: State, pressure: float, deviatoric, cell: dict | None = None) -> EnthalpyProblem:
         """The enthalpy problem of one stage (``cell``: a cell entry overriding the spec's)."""
         lim, conv = self.spec.limits, self.spec.convergence
-        strategy = self.cell if cell is None else registry.create("cells", cell)
+        if cell is None:
+            strategy = self.cell
+        else:  # a stage's own cell entry (a shear protocol's shear_cell): built once per run
+            import json
+
+            key = json.dumps(cell, sort_keys=True)
+            strategy = self._stage_cells.get(key)
+            if strategy is None:
+                strategy = self._stage_cells[key] = registry.create("cells", cell)
         return EnthalpyProblem(state, self.evaluator, self.broad_phase, strategy, pressure, deviatoric,
                                limits=StepLimits(lim.displacement, lim.rotation, lim.strain),
                                tolerances=Tolerances(conv.force, conv.stress))
