@@ -28,6 +28,7 @@ import pytest
 from pydantic import ValidationError
 
 from granular import registry
+from granular._plugin import nested_entries, validate_entry
 from granular.broadphase.brute import BruteForce
 from granular.enthalpy import metric_derivative_internal
 from granular.kernels.rotation import random_quaternions
@@ -47,6 +48,12 @@ def _common_contract(role, name):
     assert json.loads(json.dumps(spec)) == spec
     again = registry.create(role, spec)
     assert type(again) is type(obj) and again.params == obj.params and again.to_spec() == spec
+    # what the object writes back is the normalized spec entry, nested plugin entries included
+    # (a PluginField whose default is not validated would write back an entry that changes
+    # when read: the spec would not round-trip)
+    assert validate_entry(role, spec) == spec
+    for sub_role, sub in nested_entries(role, spec):
+        assert validate_entry(sub_role, sub) == sub
     with pytest.raises((ValidationError, TypeError)):
         cls(**cls.example_params(), no_such_parameter_xyz=1)
     with pytest.raises((ValidationError, TypeError, registry.RegistryError)):
