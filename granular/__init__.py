@@ -20,7 +20,12 @@ _LAZY = {
     "RunSpec": ("granular.spec", "RunSpec"),
     "SpecError": ("granular.spec", "SpecError"),
     "Simulation": ("granular.simulation", "Simulation"),
-    "RunResult": ("granular.simulation", "RunResult"),
+    "RunResult": ("granular.results", "RunResult"),
+    "RunSummary": ("granular.results", "RunSummary"),
+    "StageResult": ("granular.results", "StageResult"),
+    "Run": ("granular.loop", "Run"),
+    "Observer": ("granular.loop", "Observer"),
+    "read_result": ("granular.record", "read_result"),
     "State": ("granular.state", "State"),
     "overlap": ("granular.overlap", "overlap"),
     "registry": ("granular.registry", None),
@@ -47,7 +52,8 @@ def run(spec, out=None, progress: bool = False, resume: bool = False):
     -------
     RunResult
         ``.state`` (final packing), ``.history`` (convergence history),
-        ``.summary`` (final figures), ``.stages``.
+        ``.summary`` (a :class:`~granular.results.RunSummary`, readable by attribute or
+        key), ``.stages`` (:class:`~granular.results.StageResult` per stage), ``.analysis``.
     """
     from pathlib import Path
 
