@@ -44,6 +44,7 @@ plugins:
 nav:
   - Home: index.md
   - Quickstart: quickstart.md
+  - Architecture: architecture.md
   - Tutorial: tutorial.md
   - The run spec: spec.md
   - Physics: physics.md
