@@ -74,6 +74,7 @@ def test_bind_returns_an_immutable_evaluator(kind):
 def test_potentials_have_no_prepare():
     for kind in registry.available("potentials"):
         cls = registry.load("potentials", kind)
+        assert issubclass(cls, Potential) and issubclass(cls.Bound, BoundPotential)
         assert not hasattr(cls, "prepare"), f"{kind} still mutates itself in prepare()"
         assert not hasattr(cls, "evaluate"), f"{kind}: evaluate belongs to the bound evaluator"
 

@@ -7,7 +7,10 @@ from .pairs import radial_contacts, radial_pairs
 
 @jit(inline=True)
 def harmonic_law(r, sigma, epsilon):
-    """``E = (ε/2)(1 − r/σ)²`` for ``r < σ``: returns ``(E, −dE/dr, d²E/dr²) = (E, ε(1 − r/σ)/σ, ε/σ²)``.
+    """``E = (ε/2)(1 − r/σ)²`` for ``r < σ``.
+
+    Returns ``(E, −dE/dr, d²E/dr²) = (E, ε(1 − r/σ)/σ, ε/σ²)`` (energy, energy/length,
+    energy/length²).
 
     References
     ----------
