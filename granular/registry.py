@@ -129,7 +129,7 @@ _REGISTERED: dict[str, dict[str, tuple[type, PluginInfo, bool]]] = {r.name: {} f
 #: Loaded classes, by (role, name).
 _LOADED: dict[tuple[str, str], type] = {}
 
-_Source = Union[EntryPoint, type]
+_Source = Union[EntryPoint, type]   # an entry point (any EntryPoint-like object) or a class
 
 
 @lru_cache(maxsize=None)
@@ -270,14 +270,14 @@ def _load(role_name: str, name: str) -> type:
     if key in _LOADED:
         return _LOADED[key]
     source, info_ = _lookup(role_name, name)
-    if isinstance(source, EntryPoint):
+    if isinstance(source, type):            # registered in-process
+        cls = source
+    else:                                   # an entry point (of importlib.metadata or its backport)
         try:
             cls = source.load()
         except Exception as exc:  # a broken plugin is an error, not a warning
             raise RegistryError(f"{role_name} plugin {name!r} ({source.value}) failed to import: "
                                 f"{exc}") from exc
-    else:
-        cls = source
     # The registered name is the spec name ("kind").  A class that does not
     # declare its own kind takes the name it is registered under; a class
     # registered under a second name (an alias) gets a subclass per extra name.

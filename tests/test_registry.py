@@ -361,3 +361,25 @@ def test_entry_point_installed_after_a_registration_is_a_clash(monkeypatch, fres
     with pytest.raises(registry.RegistryError) as exc:
         registry.available("potentials")
     assert "pkg-a" in str(exc.value) and f"{__name__}:_Gel" in str(exc.value)
+
+
+def test_entry_point_like_objects_load(monkeypatch, fresh_registry):
+    """Entry points of the importlib_metadata backport (not importlib.metadata.EntryPoint
+    instances) load like any other: only classes are taken as in-process registrations."""
+    from granular.shapes.platonic import Cube
+
+    class DuckCube(Cube):
+        kind = "duck-cube"
+
+    class DuckEntryPoint:
+        name, value, group = "duck-cube", "duck:DuckCube", registry.GROUPS["shapes"]
+        dist = _FakeDist("duck-shapes", "1.0")
+
+        def load(self):
+            return DuckCube
+
+    monkeypatch.setattr(registry, "entry_points", _fake_entry_points([DuckEntryPoint()]))
+    registry.refresh()
+    assert registry.load("shapes", "duck-cube") is DuckCube
+    info = registry.info("shapes", "duck-cube")
+    assert (info.distribution, info.source) == ("duck-shapes", registry.ENTRY_POINT)
