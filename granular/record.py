@@ -199,14 +199,32 @@ def read_summary(data: dict, protocol_summary: type[ProtocolSummary] = ProtocolS
     return RunSummary.from_flat(data, protocol_summary)
 
 
-def read_result(path, sim, data: dict | None = None) -> RunResult:
-    """A finished run file as the :class:`RunResult` it was written with (``sim`` the
-    built run of its spec, for the shapes and the protocol's summary model)."""
+def read_result(path, sim=None, data: dict | None = None) -> RunResult:
+    """A run file as the :class:`RunResult` it was written with.
+
+    Parameters
+    ----------
+    path : path
+        The HDF5 run file.
+    sim : Simulation, optional
+        The built run of its spec (its shapes and protocol are used); default: built
+        from the spec stored in the file.
+    data : dict, optional
+        The file's contents, if already read (:func:`granular.io.hdf5.read_run`).
+    """
     data = hdf5.read_run(path) if data is None else data
-    state = hdf5.read_state(path, shapes=sim.shapes)
+    if sim is None:
+        from . import registry
+        from .spec import RunSpec
+
+        spec = RunSpec.from_data(data.get("spec"), source=f"{path} (stored spec)")
+        shapes, summary_model = spec.shapes, registry.load("protocols", spec.protocol["kind"]).Summary
+    else:
+        spec, shapes, summary_model = sim.spec, sim.shapes, type(sim.protocol).Summary
+    state = hdf5.read_state(path, shapes=shapes)
     rec = read_record(data)
-    summary = read_summary(hdf5.read_attributes(path), type(sim.protocol).Summary)
-    result = RunResult(state.wrapped(), rec.history_arrays(), summary, rec.stages, sim.spec)
+    summary = read_summary(hdf5.read_attributes(path), summary_model)
+    result = RunResult(state.wrapped(), rec.history_arrays(), summary, rec.stages, spec)
     result.analysis = data.get("analysis", {}) or {}
     return result
 

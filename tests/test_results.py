@@ -56,6 +56,8 @@ def test_finished_file_gives_back_its_summary(kind, tmp_path):
 
     again = read_result(out, Simulation(_spec(kind)))
     assert again.summary.same_as(first.summary), _diff(first.summary, again.summary)
+    alone = read_result(out)  # from the file alone (its stored spec)
+    assert alone.summary.same_as(first.summary) and type(alone.summary.protocol) is type(first.summary.protocol)
     assert len(again.stages) == len(first.stages)
     for a, b in zip(first.stages, again.stages):
         assert b.same_as(a), _diff(a, b)
