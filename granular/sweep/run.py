@@ -79,7 +79,17 @@ def point_status(path: str | Path, spec=None) -> str:
         except (TypeError, ValueError):
             return "unreadable"
         if stored != spec.model_dump(mode="json"):
-            return "mismatch"
+            # Compare normalized forms: a file written before a plugin gained a defaulted
+            # parameter (a shear protocol's shear_cell now holds the cell's defaults) is
+            # still a run of this spec.
+            from ..spec import RunSpec, SpecError
+
+            try:
+                same = RunSpec.from_data(stored).model_dump(mode="json") == spec.model_dump(mode="json")
+            except SpecError:
+                same = False
+            if not same:
+                return "mismatch"
     if complete:
         return "done" if converged else "not-converged"
     return "incomplete" if has_ck else "unreadable"
