@@ -5,7 +5,6 @@ problem, naming the file and field, no traceback)."""
 from __future__ import annotations
 
 import json
-import time
 
 import numpy as np
 import pytest
@@ -187,13 +186,14 @@ def test_run_not_converged_exits_1(tmp_path):
 def test_unwritable_output_fails_before_computing(tmp_path, where):
     out = tmp_path / "nope" / "run.h5" if where == "missing-folder" else tmp_path
     before = sorted(tmp_path.rglob("*"))
-    t0 = time.perf_counter()
-    # the 1600-sphere example takes minutes: only an early refusal is quick
-    proc = run_cli("run", EXAMPLES / "spheres_1600.json", "--out", out, "--quiet", timeout=120)
-    elapsed = time.perf_counter() - t0
+    # with progress on, a run that took even one iteration opens its "stage 1/1" line on stderr
+    proc = run_cli("run", EXAMPLES / "spheres_small.json", "--out", out, timeout=300)
     assert proc.returncode == 2, (proc.stdout, proc.stderr)
-    assert elapsed < 5.0, f"took {elapsed:.1f} s: computed before checking the output"
     _no_traceback(proc)
+    assert "stage 1/1" not in proc.stderr, f"computed before checking the output: {proc.stderr}"
+    assert proc.stdout == ""
+    assert [ln for ln in proc.stderr.splitlines() if ln.strip()] == [
+        ln for ln in proc.stderr.splitlines() if ln.startswith("granular: error:")]
     assert str(out) in proc.stderr
     assert sorted(tmp_path.rglob("*")) == before
     assert not (tmp_path / "nope").exists()

@@ -20,9 +20,10 @@ from pathlib import Path
 
 import pytest
 
+from conftest import granular_cmd
+
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = ROOT / "docs"
-GRANULAR = Path(sys.executable).with_name("granular")
 
 _FENCE = re.compile(r"^```(\w+)[^\n]*\n(.*?)^```[ \t]*$", re.S | re.M)
 
@@ -71,10 +72,9 @@ def test_spec_md_covers_every_field_and_builtin_plugin():
 def _run_granular(line: str, cwd: Path) -> None:
     argv = shlex.split(line, comments=True)
     assert argv and argv[0] == "granular", line
-    exe = str(GRANULAR) if GRANULAR.exists() else None
-    cmd = [exe, *argv[1:]] if exe else [sys.executable, "-m", "granular.cli", *argv[1:]]
     env = {**os.environ, "MPLBACKEND": "Agg"}
-    proc = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=120, env=env)
+    proc = subprocess.run(granular_cmd(*argv[1:]), cwd=cwd, capture_output=True, text=True, timeout=120,
+                          env=env)
     assert proc.returncode == 0, f"`{line}` exited {proc.returncode}:\n{proc.stdout}\n{proc.stderr}"
 
 

@@ -272,3 +272,17 @@ def test_stale_temporaries_match_the_sweep_cleaner(tmp_path):
     assert tmp.name.startswith(".p.h5" + atomic.TEMP_MARK)
     _clean_temporaries(target)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_run_onto_a_planted_symlink_is_refused_before_computing(tmp_path):
+    from conftest import EXAMPLES, run_cli
+
+    victim = tmp_path / "victim.h5"
+    victim.write_bytes(b"precious")
+    link = tmp_path / "out.h5"
+    link.symlink_to(victim)
+    proc = run_cli("run", EXAMPLES / "spheres_small.json", "--out", link, timeout=300)
+    assert proc.returncode == 2, proc.stderr
+    assert "out.h5: is a symbolic link" in proc.stderr and "Traceback" not in proc.stderr
+    assert "stage 1/1" not in proc.stderr  # refused before the first iteration
+    assert victim.read_bytes() == b"precious" and link.is_symlink()

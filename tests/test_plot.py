@@ -1,26 +1,24 @@
 """`granular plot`: figures of run files."""
 from __future__ import annotations
 
-import json
-import subprocess
-import sys
-
 import pytest
+
+from conftest import run_cli, sphere_spec, write_json
 
 pytest.importorskip("matplotlib")
 
-CLI = [sys.executable, "-m", "granular.cli"]
+
+def _run_spec(tmp_path, name, spec):
+    """Run ``spec`` with the command line into ``tmp_path/<name>.h5``."""
+    out = tmp_path / f"{name}.h5"
+    run_cli("run", write_json(tmp_path / f"{name}.json", spec), "--out", out, "--quiet")
+    return out
 
 
 def _run(tmp_path, name, **extra):
-    spec = {"seed": 3, "grains": [{"shape": {"kind": "sphere", "diameter": 1.0}, "count": 16},
-                                  {"shape": {"kind": "sphere", "diameter": 1.4}, "count": 16}],
-            "stress": {"pressure": 1e-3}, "convergence": {"force": 1e-6, "stress": 1e-6}, **extra}
-    sp = tmp_path / f"{name}.json"
-    sp.write_text(json.dumps(spec))
-    out = tmp_path / f"{name}.h5"
-    subprocess.run(CLI + ["run", str(sp), "--out", str(out), "--quiet"], check=False)
-    return out
+    """32 bidisperse spheres (seed 3) jammed to 1e-6."""
+    return _run_spec(tmp_path, name, sphere_spec(16, 16, seed=3, pressure=1e-3,
+                                                 convergence={"force": 1e-6, "stress": 1e-6}, **extra))
 
 
 def _is_png(path):
@@ -29,27 +27,26 @@ def _is_png(path):
 
 def test_history_rdf_shear_ladder_figures(tmp_path):
     run = _run(tmp_path, "plain")
-    subprocess.run(CLI + ["analyze", str(run), "rdf"], check=True, capture_output=True)
+    run_cli("analyze", run, "rdf", check_rc=0)
     for fig in ("history", "rdf"):
         out = tmp_path / f"{fig}.png"
-        p = subprocess.run(CLI + ["plot", str(run), fig, "--out", str(out)], capture_output=True, text=True)
+        p = run_cli("plot", run, fig, "--out", out)
         assert p.returncode == 0, p.stderr
         assert _is_png(out)
     shear = _run(tmp_path, "shear", protocol={"kind": "oscillatory-shear", "amplitude": 2e-3, "periods": 1,
                                               "steps_per_period": 6})
     out = tmp_path / "shear.png"
-    assert subprocess.run(CLI + ["plot", str(shear), "shear", "--out", str(out)]).returncode == 0
+    assert run_cli("plot", shear, "shear", "--out", out).returncode == 0
     assert _is_png(out)
     ladder = _run(tmp_path, "ladder", protocol={"kind": "pressure-ladder", "steps": 2, "fit_points": 3})
     out = tmp_path / "ladder.png"
-    assert subprocess.run(CLI + ["plot", str(ladder), "ladder", "--out", str(out)]).returncode == 0
+    assert run_cli("plot", ladder, "ladder", "--out", out).returncode == 0
     assert _is_png(out)
 
 
 def test_plot_of_the_wrong_kind_is_a_clear_error(tmp_path):
     run = _run(tmp_path, "plain")
-    p = subprocess.run(CLI + ["plot", str(run), "shear", "--out", str(tmp_path / "x.png")],
-                       capture_output=True, text=True)
+    p = run_cli("plot", run, "shear", "--out", tmp_path / "x.png")
     assert p.returncode == 2 and "not a shear-protocol run" in p.stderr and "Traceback" not in p.stderr
 
 
@@ -76,10 +73,7 @@ def test_angles_figure_of_face_contacts(tmp_path):
     spec = {"seed": 2, "grains": [{"shape": {"kind": "tetrahedron"}, "count": 12}],
             "stress": {"pressure": 1e-3}, "convergence": {"force": 1e-5, "stress": 1e-5},
             "analyses": [{"kind": "face-contacts"}]}
-    sp = tmp_path / "tet.json"
-    sp.write_text(json.dumps(spec))
-    run = tmp_path / "tet.h5"
-    subprocess.run(CLI + ["run", str(sp), "--out", str(run), "--quiet"], check=False)
+    run = _run_spec(tmp_path, "tet", spec)
     from granular.export.plot import plot_file
 
     out = tmp_path / "angles.png"
@@ -113,10 +107,7 @@ def test_shear_figure_draws_per_stage_face_contacts_and_order(tmp_path):
             "stress": {"pressure": 1e-3}, "convergence": {"force": 1e-5, "stress": 1e-5},
             "protocol": {"kind": "shear-ramp", "max_ratio": 0.01, "steps": 2, "back": False},
             "analyses": [{"kind": "face-contacts"}, {"kind": "nematic"}]}
-    sp = tmp_path / "ramp.json"
-    sp.write_text(json.dumps(spec))
-    run = tmp_path / "ramp.h5"
-    subprocess.run(CLI + ["run", str(sp), "--out", str(run), "--quiet"], check=False)
+    run = _run_spec(tmp_path, "ramp", spec)
     from granular.io.hdf5 import read_run
 
     z = _stage_series(read_run(run), "face-contacts.Z_ff")
@@ -129,12 +120,11 @@ def test_shear_figure_draws_per_stage_face_contacts_and_order(tmp_path):
 def test_plot_all_writes_every_figure_that_applies(tmp_path):
     shear = _run(tmp_path, "shear", protocol={"kind": "shear-ramp", "max_ratio": 0.02, "steps": 3, "back": False},
                  analyses=[{"kind": "rdf"}])
-    p = subprocess.run(CLI + ["plot", str(shear), "all", "--out", str(tmp_path / "figs")], capture_output=True,
-                       text=True)
+    p = run_cli("plot", shear, "all", "--out", tmp_path / "figs")
     assert p.returncode == 0, p.stderr
     made = sorted(f.name for f in (tmp_path / "figs").iterdir())
     assert made == ["shear-history.png", "shear-rdf.png", "shear-shear.png"], made
     assert all(_is_png(tmp_path / "figs" / f) for f in made)
     assert "ladder skipped" in p.stdout and "not a pressure-ladder run" in p.stdout
-    p = subprocess.run(CLI + ["plot", str(shear), "shear"], capture_output=True, text=True)
+    p = run_cli("plot", shear, "shear")
     assert p.returncode == 2 and "--out" in p.stderr and "Traceback" not in p.stderr

@@ -1,10 +1,6 @@
 """Shear-stress protocols and `granular analyze`, on small packings."""
 from __future__ import annotations
 
-import json
-import subprocess
-import sys
-
 import h5py
 import numpy as np
 import pytest
@@ -12,12 +8,12 @@ import pytest
 import granular
 from granular.spec import RunSpec
 
+from conftest import last_json_line, run_cli, sphere_spec, write_json
+
 
 def _spheres(n=32, seed=3, p=1e-3, **extra):
-    return {"seed": seed,
-            "grains": [{"shape": {"kind": "sphere", "diameter": 1.0}, "count": n},
-                       {"shape": {"kind": "sphere", "diameter": 1.4}, "count": n}],
-            "stress": {"pressure": p}, **extra}
+    """``n`` + ``n`` bidisperse spheres, seed 3 (conftest's :func:`sphere_spec`)."""
+    return sphere_spec(n, n, seed=seed, pressure=p, **extra)
 
 
 def test_oscillatory_shear_small_amplitude_is_elastic():
@@ -168,30 +164,26 @@ def test_shear_ramp_beyond_yield_stops_as_flowed():
 def test_analyze_stores_results(tmp_path):
     out = tmp_path / "run.h5"
     spec = _spheres(analyses=[{"kind": "stress"}])
-    spec_path = tmp_path / "spec.json"
-    spec_path.write_text(json.dumps(spec))
-    cli = [sys.executable, "-m", "granular.cli"]
-    subprocess.run(cli + ["run", str(spec_path), "--out", str(out), "--quiet"], check=True)
-    p = subprocess.run(cli + ["analyze", str(out), "contacts", "rdf", "--json"], capture_output=True,
-                       text=True)
+    spec_path = write_json(tmp_path / "spec.json", spec)
+    run_cli("run", spec_path, "--out", out, "--quiet", check_rc=0)
+    p = run_cli("analyze", out, "contacts", "rdf", "--json")
     assert p.returncode == 0, p.stderr
-    res = json.loads(p.stdout.strip().splitlines()[-1])
+    res = last_json_line(p.stdout)
     assert res["contacts"]["n_contacts"] > 0
     with h5py.File(out) as f:
         assert "analysis/contacts" in f and "analysis/rdf" in f and "analysis/stress" in f
         assert f.attrs["complete"]
-    bad = subprocess.run(cli + ["analyze", str(out), "no-such-analysis"], capture_output=True, text=True)
+    bad = run_cli("analyze", out, "no-such-analysis")
     assert bad.returncode == 2 and "no-such-analysis" in bad.stderr and "Traceback" not in bad.stderr
 
 
 def test_analyze_refuses_truncated_and_foreign_files(tmp_path):
-    cli = [sys.executable, "-m", "granular.cli"]
     foreign = tmp_path / "foreign.h5"
     with h5py.File(foreign, "w") as f:
         f["x"] = np.arange(3)
     truncated = tmp_path / "truncated.h5"
     truncated.write_bytes(b"\x89HDF\r\n\x1a\n" + b"\0" * 100)
     for path in (foreign, truncated, tmp_path / "missing.h5"):
-        p = subprocess.run(cli + ["analyze", str(path), "stress"], capture_output=True, text=True)
+        p = run_cli("analyze", path, "stress")
         assert p.returncode == 2, (path, p.stderr)
         assert str(path.name) in p.stderr and "Traceback" not in p.stderr

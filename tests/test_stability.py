@@ -2,8 +2,9 @@
 
 Every case either converges correctly (``|p_int/p - 1| <= 1e-6``, residuals
 below the requested tolerances) or stops cleanly (``converged`` False with a
-specific message, in bounded wall time) — never NaN, never a hang, never a
-silent wrong answer.  Known defects are strict ``xfail`` tests that name the bug.
+specific message that names the limit that stopped it: the iteration cap, the
+spec's wall-time limit, the flow guard or the line search giving up; no test
+asserts on elapsed time) — never NaN, never a hang, never a silent wrong answer.  Known defects are strict ``xfail`` tests that name the bug.
 
 Fast part (default, small N, well under a minute of CPU); the minutes-long
 cases are marked ``slow`` (``pytest -m slow``).  Each case prints one
@@ -130,12 +131,21 @@ def assert_converged(result, pressure, force=1e-8, stress=1e-8, shear=True) -> N
     assert result.state.density == pytest.approx(s["density"], rel=1e-12)
 
 
-def assert_clean_stop(result, wall, wall_limit) -> None:
+#: The messages of the stops that bound a run (its own limits, no assert on elapsed time).
+ITERATION_CAP = "maximum number of iterations reached"
+WALL_LIMIT = "wall time limit"
+LINE_SEARCH = "line search failed"
+FLOWED = "the cell stretched by a principal strain"
+
+
+def assert_clean_stop(result, *reasons: str) -> None:
+    """Unconverged, with a message that names one of ``reasons`` (the run stopped on one of
+    the limits that bound it, not by chance or by a hang)."""
     s = result.summary
     assert s["converged"] is False
     msg = s.get("message", "")
     assert isinstance(msg, str) and msg and msg != "converged"
-    assert wall <= wall_limit, f"took {wall:.1f} s"
+    assert any(r in msg for r in reasons), f"stopped with {msg!r}, expected one of {reasons}"
 
 
 def problem_of(spec: dict, state: State, pressure: float, deviatoric=Z3):
@@ -175,11 +185,13 @@ def test_lowest_pressure_spheres_stop_cleanly():
     """p = 1e-8 ε/d³: contacts overlap by ~1e-8 d, so force balance to 1e-8 of the contact
     force needs positions to ~1e-16 d — below double precision.  Bounded by max_iterations the
     run must stop unconverged, finite, with a message."""
-    r, wall = run_case("spheres-16 p=1e-8 (capped)",
+    r, _ = run_case("spheres-16 p=1e-8 (capped)",
                        spec_of(SPHERES, 1e-8, initial={"kind": "random", "density": 0.5},
                                convergence={"max_iterations": 3000}))
-    assert_clean_stop(r, wall, 30)
+    assert_clean_stop(r, ITERATION_CAP, LINE_SEARCH)
     assert r.summary["iterations"] <= 3000
+    if ITERATION_CAP in r.summary["message"]:
+        assert r.summary["iterations"] == 3000
 
 
 @pytest.mark.parametrize("pressure", [1e-4, 1e-1])
@@ -209,15 +221,15 @@ def test_octahedral_s1_is_cube_and_stops_cleanly():
     shape = granular.shapes.create("octahedral", s=1.0)
     assert len(shape.vertices) == 8
     np.testing.assert_allclose(np.sort(np.abs(shape.vertices).ravel()), 0.5, atol=1e-12)
-    r, wall = run_case("octahedral s=1 (cube), 8, capped",
+    r, _ = run_case("octahedral s=1 (cube), 8, capped",
                        spec_of(grains({"kind": "octahedral", "s": 1.0}, 8), 1e-4,
                                convergence={"max_iterations": 3000}))
     s = r.summary
     if s["converged"]:
         assert_converged(r, 1e-4)
     else:
-        assert_clean_stop(r, wall, 30)
-        assert s["iterations"] == 3000 and "iterations" in s["message"]
+        assert_clean_stop(r, ITERATION_CAP)
+        assert s["iterations"] == 3000
 
 
 @pytest.mark.parametrize("case,shape,conv", [
@@ -497,9 +509,11 @@ def test_deviatoric_twice_the_pressure_stops_cleanly(jammed, tmp_path, start):
                    convergence={"max_iterations": 3000, "max_wall_time_s": 20})
     if start == "jammed":
         spec["initial"] = {"kind": "file", "path": write_initial(tmp_path / "jammed.h5", spec0, st)}
-    r, wall = run_case(f"spheres-16 τxy=2p from {start}", spec)
-    assert_clean_stop(r, wall, 30)
+    r, _ = run_case(f"spheres-16 τxy=2p from {start}", spec)
+    assert_clean_stop(r, ITERATION_CAP, WALL_LIMIT, FLOWED)
     assert r.summary["iterations"] <= 3000
+    if ITERATION_CAP in r.summary["message"]:
+        assert r.summary["iterations"] == 3000
 
 
 # --------------------------------------------------------------------------- precision
@@ -587,36 +601,36 @@ def test_rigid_rotation_leaves_energy_and_stress_invariants(jammed, name):
 def test_lowest_pressure_spheres_default_tolerance():
     """p = 1e-8 to the default 1e-8 tolerances: converges or stops on the line-search
     round-off message within a minute (measured: stops at force ~1e-7, |p_int/p-1| ~ 5e-9)."""
-    r, wall = run_case("spheres-16 p=1e-8 (default tol, 60 s)",
+    r, _ = run_case("spheres-16 p=1e-8 (default tol, 60 s)",
                        spec_of(SPHERES, 1e-8, initial={"kind": "random", "density": 0.5},
                                convergence={"max_wall_time_s": 60}))
     if r.summary["converged"]:
         assert_converged(r, 1e-8)
     else:
-        assert_clean_stop(r, wall, 90)
+        assert_clean_stop(r, LINE_SEARCH, WALL_LIMIT)
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("pressure", [1e-8, 1e-6])
 def test_low_pressure_tetrahedra(pressure):
-    r, wall = run_case(f"tetrahedra-8 p={pressure:g} (φ0=0.5)",
+    r, _ = run_case(f"tetrahedra-8 p={pressure:g} (φ0=0.5)",
                        spec_of(grains(TET, 8), pressure, initial={"kind": "random", "density": 0.5},
                                convergence={"max_wall_time_s": 120}))
     if r.summary["converged"]:
         assert_converged(r, pressure)
     else:
-        assert_clean_stop(r, wall, 150)
+        assert_clean_stop(r, LINE_SEARCH, WALL_LIMIT)
 
 
 @pytest.mark.slow
 def test_random_cubes_loose_tolerance():
-    r, wall = run_case("8 cubes, random start, tol 1e-6 (120 s)",
+    r, _ = run_case("8 cubes, random start, tol 1e-6 (120 s)",
                        spec_of(grains({"kind": "cube"}, 8), 1e-4,
                                convergence={"force": 1e-6, "stress": 1e-6, "max_wall_time_s": 120}))
     if r.summary["converged"]:
         assert_converged(r, 1e-4, force=1e-6, stress=1e-6)
     else:
-        assert_clean_stop(r, wall, 150)
+        assert_clean_stop(r, LINE_SEARCH, WALL_LIMIT)
 
 
 @pytest.mark.slow
