@@ -598,3 +598,23 @@ def test_scipy_iterate_abandoned_frees_its_thread():
     assert any(t.name == "granular-optimizer" for t in threading.enumerate())
     run.close()
     assert not any(t.name == "granular-optimizer" for t in threading.enumerate())
+
+
+def test_stored_specs_of_older_files_are_upgraded():
+    """Run files written before #12 store ``optimizer.max_iterations`` (it was ignored):
+    ``upgrade_stored_spec`` drops it so that they can still be resumed and analysed."""
+    import json
+
+    from granular.optimizers.base import upgrade_stored_spec
+    from granular.spec import RunSpec, SpecError
+
+    from conftest import sphere_spec
+
+    old = sphere_spec(4, 4, optimizer={"kind": "lbfgs", "max_iterations": 1_000_000, "memory": 7})
+    with pytest.raises(SpecError, match="optimizer.max_iterations"):
+        RunSpec.from_data(old)
+    spec = RunSpec.from_data(upgrade_stored_spec(json.dumps(old)))
+    assert spec.optimizer["memory"] == 7 and "max_iterations" not in spec.optimizer
+    assert upgrade_stored_spec(old)["optimizer"] == {"kind": "lbfgs", "memory": 7}
+    assert old["optimizer"]["max_iterations"] == 1_000_000  # the caller's data is not changed
+    assert upgrade_stored_spec("not json") == "not json"

@@ -222,6 +222,40 @@ def preconditioner(problem: Problem, x: np.ndarray, use: bool) -> np.ndarray:
     return D
 
 
+#: Optimizer parameters that are no longer accepted; run files written before
+#: hold them in their stored spec (``max_iterations``: accepted and ignored until
+#: issue #12, the limit was always ``convergence.max_iterations``).
+RETIRED_PARAMETERS = ("max_iterations",)
+
+
+def upgrade_stored_spec(data: Any) -> Any:
+    """A spec stored in an older run file, without the retired optimizer parameters.
+
+    Parameters
+    ----------
+    data : dict or str
+        The stored spec (JSON text or its data).
+
+    Returns
+    -------
+    dict or object
+        A copy of the data whose ``optimizer`` entry lacks :data:`RETIRED_PARAMETERS`
+        (they never had an effect, so the run is the same); anything that is not a
+        spec object is returned as given, for the validator to report.
+    """
+    if isinstance(data, (str, bytes)):
+        import json
+
+        try:
+            data = json.loads(data)
+        except ValueError:
+            return data
+    if not isinstance(data, dict) or not isinstance(data.get("optimizer"), dict):
+        return data
+    optimizer = {k: v for k, v in data["optimizer"].items() if k not in RETIRED_PARAMETERS}
+    return {**data, "optimizer": optimizer}
+
+
 class OptimizerParams(Parameters):
     """Base of every optimizer's parameters.
 
