@@ -360,8 +360,8 @@ def test_protocol_contract(name):
             assert abs(np.trace(d)) <= 1e-15
         assert stages[0].pressure == p            # the first stage is the spec's stress
     summary = proto.summarize([])
-    assert isinstance(summary, dict)
-    json.dumps(summary)
+    assert isinstance(summary, cls.Summary)   # the declared model, nothing undeclared
+    json.dumps(summary.to_dict(), allow_nan=True)
 
 
 def test_pressure_ladder_extrapolates_a_linear_law():
