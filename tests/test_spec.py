@@ -496,3 +496,27 @@ def test_built_shapes_not_pickled():
     spec = RunSpec.from_data(TWO_SPECIES)
     again = pickle.loads(pickle.dumps(spec))
     assert again == spec and [s.params for s in again.shapes] == [s.params for s in spec.shapes]
+
+
+def test_sweep_point_written_before_nested_defaults_is_not_a_mismatch(tmp_path):
+    """A sweep point's file written when ``shear_cell`` was stored as given ({"kind":
+    "variable"}) is a run of the same spec now that the spec stores it normalized."""
+    import h5py
+
+    from granular.io.hdf5 import FORMAT
+    from granular.sweep.run import point_status
+
+    spec = RunSpec.from_data(RAMP)
+    old = json.loads(spec.to_json())
+    old["protocol"]["shear_cell"] = {"kind": "variable"}               # as files stored it before
+    path = tmp_path / "p.h5"
+    with h5py.File(path, "w") as f:
+        f.attrs.update(format=FORMAT, complete=True, converged=True, spec=json.dumps(old))
+        for name in ("state/cell", "state/fractional", "state/species"):
+            f[name] = [0]
+    assert point_status(path, spec) == "done"
+    other = RunSpec.from_data(mutated(RAMP, lambda d: d["protocol"].update(shear_cell={"kind": "fixed-shape"})))
+    assert point_status(path, other) == "mismatch"
+    with h5py.File(path, "a") as f:
+        f.attrs["spec"] = json.dumps({**old, "seed": -1})            # no longer a valid spec
+    assert point_status(path, spec) == "mismatch"
