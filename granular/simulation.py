@@ -58,7 +58,7 @@ class Simulation:
         for role, entry in self.spec.plugin_entries():  # nested entries (a shear_cell) too
             i = registry.info(role, entry["kind"])
             plugins[f"{role}/{entry['kind']}"] = {"value": i.value, "distribution": i.distribution,
-                                                  "version": i.version}
+                                                  "version": i.version, "source": i.source}
         return {"granular": __version__, "python": platform.python_version(), "numpy": np.__version__,
                 "scipy": scipy.__version__, "numba": numba.__version__, "plugins": plugins}
 
@@ -78,7 +78,7 @@ class Simulation:
             else:
                 from .io.hdf5 import read_state
 
-                state = read_state(init.path)
+                state = read_state(init.path, shapes=list(self.shapes))
             if state.n_grains != len(self.species):
                 raise ValueError(f"initial.path: {init.path} holds {state.n_grains} grains, the spec "
                                  f"asks for {len(self.species)}")
