@@ -22,7 +22,7 @@ def analyze_file(path: str | Path, names: list[str] | None = None) -> dict:
     data = read_run(path)
     stored = data.get("spec")
     stored = json.loads(stored) if isinstance(stored, str) else stored
-    spec = RunSpec.from_data(stored, source=f"{path} (stored spec)")
+    spec = RunSpec.from_stored(stored, source=f"{path} (stored spec)")
     entries = [{"kind": n} for n in names] if names else list(spec.analyses)
     if not entries:
         raise ValueError(f"{path}: the stored spec lists no analyses; name some "

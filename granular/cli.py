@@ -60,7 +60,7 @@ def cmd_run(args) -> int:
         data = read_run(out)
         stored = data.get("spec")
         stored = json.loads(stored) if isinstance(stored, str) else stored
-        spec = RunSpec.from_data(stored, source=f"{out} (stored spec)")
+        spec = RunSpec.from_stored(stored, source=f"{out} (stored spec)")
         if args.spec is not None:
             given = RunSpec.from_file(args.spec)
             if given.model_dump() != spec.model_dump():

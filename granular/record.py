@@ -217,7 +217,7 @@ def read_result(path, sim=None, data: dict | None = None) -> RunResult:
         from . import registry
         from .spec import RunSpec
 
-        spec = RunSpec.from_data(data.get("spec"), source=f"{path} (stored spec)")
+        spec = RunSpec.from_stored(data.get("spec"), source=f"{path} (stored spec)")
         shapes, summary_model = spec.shapes, registry.load("protocols", spec.protocol["kind"]).Summary
     else:
         spec, shapes, summary_model = sim.spec, sim.shapes, type(sim.protocol).Summary

@@ -249,6 +249,15 @@ class RunSpec(Strict):
         except registry.RegistryError as exc:
             raise SpecError(f"{source}: {exc}") from None
 
+    @classmethod
+    def from_stored(cls, data: Any, source: str = "stored spec") -> "RunSpec":
+        """Validate a spec stored in a run file (JSON text or data), written by this or an
+        older version: parameters that were retired without ever changing a run (an
+        optimizer's ``max_iterations``) are dropped first, so older files stay readable."""
+        from .optimizers.base import upgrade_stored_spec
+
+        return cls.from_data(upgrade_stored_spec(data), source=source)
+
     def to_json(self) -> str:
         return self.model_dump_json(indent=2)
 

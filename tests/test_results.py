@@ -136,3 +136,21 @@ def test_stage_measures_and_analysis_scalars_round_trip():
     assert back.same_as(st)
     assert back.analysis == {"nematic.S2": 0.25, "contacts.n_rattlers": 2}
     assert math.isnan(back["nonaffine_rms"])
+
+
+def test_files_of_older_versions_stay_readable(tmp_path):
+    """Run files written before ``optimizer.max_iterations`` was retired hold it in their
+    stored spec; reading, resuming and analysing them must still work."""
+    import h5py
+
+    out = tmp_path / "old.h5"
+    first = granular.run(_spec("hydrostatic"), out=out)
+    with h5py.File(out, "r+") as f:
+        stored = json.loads(f.attrs["spec"])
+        stored["optimizer"]["max_iterations"] = 1_000_000
+        f.attrs["spec"] = json.dumps(stored)
+    assert read_result(out).summary.same_as(first.summary)
+    again = run_cli("run", "--resume", out, "--json", "--quiet")
+    assert again.returncode == 0, again.stderr
+    ana = run_cli("analyze", out, "stress", "--json")
+    assert ana.returncode == 0, ana.stderr

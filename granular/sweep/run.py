@@ -85,7 +85,7 @@ def point_status(path: str | Path, spec=None) -> str:
             from ..spec import RunSpec, SpecError
 
             try:
-                same = RunSpec.from_data(stored).model_dump(mode="json") == spec.model_dump(mode="json")
+                same = RunSpec.from_stored(stored).model_dump(mode="json") == spec.model_dump(mode="json")
             except SpecError:
                 same = False
             if not same:
