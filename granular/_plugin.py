@@ -39,7 +39,8 @@ def _error_text(exc: ValidationError, kind: str) -> str:
         msg = e["msg"]
         if msg.startswith("Value error, "):
             msg = msg[len("Value error, "):]
-        parts.append(f"{'.'.join(str(p) for p in e['loc']) or kind}: {msg}")
+        loc = ".".join(str(p) for p in e["loc"])
+        parts.append(f"{loc}: {msg}" if loc else msg)  # the caller prefixes the kind
     return "; ".join(parts)
 
 
