@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import sys
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Callable, Iterator
 
 import numpy as np
@@ -28,6 +28,10 @@ from .io import hdf5
 from .record import (RunFile, RunRecord, Totals, analysis_scalars, read_record, read_result,
                      run_summary, stage_result)
 from .results import HISTORY_COLUMNS, RunResult
+
+#: Most re-basings of the reference cell per stage before ``σ_int ≠ σ_ext`` stops it
+#: (:meth:`Run._balance`; each shrinks the mismatch by ~|τ|/G, so a jammed state needs 1–3).
+MAX_REBASES = 8
 
 
 @dataclass
@@ -328,6 +332,7 @@ class Run:
                     self.base_evaluations = int(checkpoint["stage_base_evaluations"])
                 checkpoint = None
                 result, reason = yield from self._minimize(k, stage, problem, x0, opt_state)
+                problem, result, reason = yield from self._balance(k, stage, problem, result, reason)
                 state = self._finish_stage(k, stage, problem, result, reason)
                 for obs in self.observers:
                     obs.on_stage(self, k)
@@ -368,6 +373,66 @@ class Run:
         finally:
             if not opt.done:
                 opt.close()  # the consumer left irun(): free the optimizer (a worker thread)
+
+    def _balance(self, k, stage, problem, result, reason):
+        """σ_int = σ_ext: re-base the reference cell and minimize again until it holds.
+
+        The deviatoric stress enters the enthalpy in reference-cell form (``T`` built from
+        the cell ``h0`` at the start of the minimization), so a minimum has
+        ``σ_int = p I + (V0/V) h h0⁻¹ τ h0⁻¹ h``: ``p I + τ`` only where the cell stayed near
+        ``h0``.  After a stage with ``τ ≠ 0`` in a cell with all six metric variables free
+        that converged — or, in the first stage (a start from the initial, possibly dilute
+        state), that the flow guard stopped — the stage is minimized again from its end state
+        (a new problem, so ``h0`` is the end cell), at most :data:`MAX_REBASES` times, until
+        the re-based problem is converged where it starts (its stress residual, ``|σ_net|/p``
+        per component with ``h0`` the current cell, within ``convergence.stress``).  Otherwise
+        the stage ends unconverged with a message saying why.  A stage with ``τ = 0`` is
+        exact in this form and is left as it was.  Returns ``(problem, result, reason)``.
+        """
+        sim = self.sim
+        tau = np.asarray(stage.deviatoric, dtype=float)
+        if not np.any(tau) or problem.cell.n_variables < 6:
+            return problem, result, reason
+        flow = reason is not None and reason.startswith("the cell stretched")
+        if not (result.converged or (flow and k == 0)):
+            return problem, result, reason
+        base_iterations, base_evaluations = self.base_iterations, self.base_evaluations
+        iterations, finished = result.iterations, 0   # finished: evaluations of earlier problems
+        for rounds in range(MAX_REBASES + 1):
+            # the state first: a new problem rebinds the (shared) cell strategy, after which
+            # ``problem`` no longer maps its variables
+            state = problem.caller_state(result.x)
+            finished += problem.evaluations
+            problem = sim.problem(state, stage.pressure, tau, stage.cell)
+            result = replace(result, x=problem.x0)
+            if problem.check(problem.x0).converged:
+                if not result.converged:  # stopped while flowing, in balance where it stands
+                    reason = None
+                    result = replace(result, converged=True,
+                                     message="converged (σ_int = σ_ext after re-basing the reference cell)")
+                break
+            if rounds == MAX_REBASES:
+                sigma = problem.internal_stress(problem.x0)
+                miss = float(np.max(np.abs(sigma - stage.pressure * np.eye(3) - tau)) / stage.pressure)
+                reason = (f"σ_int ≠ σ_ext after {MAX_REBASES} re-basings of the reference cell "
+                          f"(max |σ_int − σ_ext|/p = {miss:.3g}, p_int/p = "
+                          f"{np.trace(sigma) / 3 / stage.pressure:.3g}): a packing that is not jammed "
+                          "(a gas) cannot carry shear stress; jam first at the hydrostatic stress, "
+                          "then shear it (protocol oscillatory-shear or shear-ramp)")
+                result = replace(result, converged=False, message=reason)
+                break
+            self.base_iterations = base_iterations + iterations
+            self.base_evaluations = base_evaluations + finished
+            result, reason = yield from self._minimize(k, stage, problem, problem.x0, None)
+            iterations += result.iterations
+            flow = reason is not None and reason.startswith("the cell stretched")
+            if not (result.converged or (flow and k == 0)):
+                break
+        # the stage's totals over all its minimizations (_finish_stage adds the last problem's)
+        self.base_iterations = base_iterations
+        self.base_evaluations = base_evaluations + finished
+        result = replace(result, iterations=iterations, evaluations=finished + problem.evaluations)
+        return problem, result, reason
 
     def _finish_stage(self, k, stage, problem, result, reason):
         """Record stage ``k``'s result; the stage's final state (caller's frame)."""

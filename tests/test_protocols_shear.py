@@ -60,34 +60,35 @@ def test_shear_after_a_fixed_shape_jam_holds_the_jammed_stress():
     assert first["jammed"] < 0.2 * first["spec"], first
 
 
-def test_detect_yield_on_known_series():
-    from granular.protocols.shear import contraction_onset, detect_yield
+def test_nonaffine_event_diagnostic_on_known_series():
+    """The non-affine event diagnostic reported beside the yield criterion."""
+    from granular.protocols.shear import contraction_onset, detect_nonaffine_event
 
     tau = np.sin(np.linspace(0.3, 6.0, 20))                 # uneven steps, both signs
     elastic = 0.7 * np.abs(np.diff(np.concatenate([[0.0], tau])))
-    assert detect_yield(tau, elastic, 5.0) is None
+    assert detect_nonaffine_event(tau, elastic, 5.0) is None
     jump = elastic.copy()
     jump[11] *= 8.0
-    assert detect_yield(tau, jump, 5.0) == 11
-    assert detect_yield(tau, jump, 10.0) is None
+    assert detect_nonaffine_event(tau, jump, 5.0) == 11
+    assert detect_nonaffine_event(tau, jump, 10.0) is None
     # a step the minimizer did not move (round-off measure) passes its stress increment on
     still = jump.copy()
     still[3] = 1e-16
     moved = np.ones(20, dtype=bool)
     moved[3] = False
-    assert detect_yield(tau, still, 5.0, moved=moved) == 11
-    assert detect_yield(tau[:11], still[:11], 5.0, moved=moved[:11]) is None
+    assert detect_nonaffine_event(tau, still, 5.0, moved=moved) == 11
+    assert detect_nonaffine_event(tau[:11], still[:11], 5.0, moved=moved[:11]) is None
     # a plastic first step is judged against the rest of the path
     first = elastic.copy()
     first[0] *= 30.0
-    assert detect_yield(tau, first, 5.0) == 0
-    assert detect_yield(tau[:2], first[:2], 5.0) is None      # too few steps for a verdict
+    assert detect_nonaffine_event(tau, first, 5.0) == 0
+    assert detect_nonaffine_event(tau[:2], first[:2], 5.0) is None      # too few steps for a verdict
     from granular.protocols.shear import largest_rearrangement
 
     two = elastic.copy()
     two[4] *= 7.0
     two[12] *= 40.0
-    assert detect_yield(tau, two, 5.0) == 4                    # the first event …
+    assert detect_nonaffine_event(tau, two, 5.0) == 4                    # the first event …
     k, ratio = largest_rearrangement(tau, two)
     assert k == 12 and ratio == pytest.approx(40.0, rel=0.05)  # … and the largest
     ramp = np.linspace(0.1, 1.0, 10)

@@ -13,13 +13,14 @@ strain is extension-positive; a positive ``Δτ_xy`` therefore drives ``ε_xy``
 negative, and the differential shear modulus is reported as
 ``G = -∂Δτ/∂ε`` (positive for a stable packing).
 
-Yield (plastic reorganization) is detected from the grains, not the strain: after
-each step the non-affine displacement of the grains since the previous step is
-measured (:func:`rearrangement`); an elastic step moves them in proportion to the
-stress step, a plastic event by a sizeable fraction of a grain, so the first step
-whose displacement per unit stress step exceeds ``yield_factor`` × the median of the
-steps of the path is the yield point (:func:`detect_yield`).  The onset of contraction
-after dilation, the paper's reading of cube yield (Fig. 6), is reported beside it.
+Yield (plastic reorganization) is one criterion, a strain jump (:func:`detect_yield`,
+docs/physics.md): a step yields when its compliance ``−Δε/Δτ`` exceeds ``yield_jump`` ×
+``1/G``, ``G`` the elastic modulus of the path so far (the median step modulus of the
+steps before it that did not yield).  The paper's Fig. 4 marks yield where the strain
+jumps.  Two diagnostics are reported beside it, not as yield: the first step whose
+non-affine motion of the grains per unit stress step exceeds ``yield_factor`` × its
+path median (:func:`detect_nonaffine_event`, with :func:`rearrangement`) and the
+largest such event, and the onset of contraction after dilation (Fig. 6).
 All stage states share the frame and lattice basis of the jammed state, so strains
 and displacements compare like with like.
 
@@ -127,12 +128,79 @@ def _rates(stress, measure, moved):
         return keep, np.where(ds > 0, m / ds, np.nan)
 
 
-def detect_yield(stress, measure, factor, moved=None, min_steps=3):
-    """First step whose rearrangement per unit stress step exceeds ``factor`` × the median
-    over the whole path (a plastic jump: an elastic step moves the grains in proportion to
-    the stress step, and elastic steps are the majority of a path that did not flow, so the
-    median is the elastic response — also for a plastic first step, which a running median
-    could not judge); ``None`` if none.
+def _strain_steps(stress, strain, moved):
+    """The steps that moved, their signed stress increments and strain increments (a step
+    the minimizer did not move passes its stress increment on to the next that does)."""
+    s = np.asarray(stress, dtype=float)
+    e = np.asarray(strain, dtype=float)
+    ds = np.diff(np.concatenate([[0.0], s]))
+    keep, dtau, carried = [], [], 0.0
+    for k in range(len(ds)):
+        carried += ds[k]
+        if moved is None or moved[k]:
+            keep.append(k)
+            dtau.append(carried)
+            carried = 0.0
+    keep = np.array(keep, dtype=int)
+    deps = np.diff(np.concatenate([[0.0], e[keep]])) if len(keep) else np.zeros(0)
+    return keep, np.array(dtau, dtype=float), deps
+
+
+#: Default strain-jump factor ``k`` of the yield criterion (docs/physics.md, "Yield").
+YIELD_JUMP = 10.0
+
+
+def detect_yield(stress, strain, jump=YIELD_JUMP, moved=None, min_steps=3):
+    """The yield step: the first whose strain jump exceeds ``jump`` × the elastic response
+    of the path so far (docs/physics.md, "Yield").
+
+    Step ``j`` has the compliance ``c_j = −Δε_j/Δτ_j`` (stresses compression-positive,
+    strains extension-positive, so ``c_j = 1/G_j > 0`` on an elastic step, on loading and
+    unloading alike).  Its reference is ``1/G``, ``G`` the elastic modulus of the path so
+    far: the median compliance of the steps before ``j`` (those not already flagged); while
+    fewer than ``min_steps`` precede it, the median of the first ``min_steps`` other steps
+    (so a plastic first step is judged too).  Step ``j`` yields when ``c_j > jump / G``.
+
+    Parameters
+    ----------
+    stress : array (K,)
+        Δτ after each step (any unit).
+    strain : array (K,)
+        The sheared strain component ε_ab after each step (against the jammed cell).
+    jump : float
+        ``k``, > 1 (default :data:`YIELD_JUMP`).
+    moved : array of bool (K,), optional
+        Whether the minimizer moved the packing at the step (a step within the tolerance
+        takes zero iterations and carries its stress increment to the next step that
+        moves).  Default: every step moved.
+    min_steps : int
+        Fewer steps that moved than ``min_steps + 1``: no verdict (``None``).
+
+    Returns
+    -------
+    int or None
+        0-based index of the yield step, ``None`` if the path stayed elastic.
+    """
+    keep, dtau, deps = _strain_steps(stress, strain, moved)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        c = np.where(dtau != 0, -deps / dtau, np.nan)
+    ok = np.isfinite(c)
+    if ok.sum() < min_steps + 1:
+        return None
+    idx = np.flatnonzero(ok)
+    for n, j in enumerate(idx):
+        ref = np.median(c[idx[:n]]) if n >= min_steps else np.median(c[[i for i in idx if i != j][:min_steps]])
+        if ref > 0 and c[j] > jump * ref:
+            return int(keep[j])
+    return None
+
+
+def detect_nonaffine_event(stress, measure, factor, moved=None, min_steps=3):
+    """A diagnostic beside the yield criterion (not the yield): the first step whose
+    non-affine rearrangement per unit stress step exceeds ``factor`` × its median over the
+    whole path; ``None`` if none.  (Elastic steps keep that ratio within ±10 % on 100
+    tetrahedra but scatter 4.4× on a 30-cube ramp, so a fixed factor fires on small
+    precursors there; the yield is :func:`detect_yield`.)
 
     Parameters
     ----------
@@ -191,21 +259,24 @@ def shear_events(data: dict) -> dict:
     return _events_of_stages(stages[:n + 1], np.asarray(data["shear_stress"], dtype=float)[:n],
                              np.asarray(data["shear_strain"], dtype=float)[:n],
                              np.asarray(data["volumetric_strain"], dtype=float)[:n],
-                             float(proto.get("yield_factor", 5.0)), n_load)
+                             float(proto.get("yield_factor", 5.0)), n_load,
+                             float(proto.get("yield_jump", YIELD_JUMP)))
 
 
-def _events_of_stages(stages, dtau, eps, vol, factor, n_load) -> dict:
+def _events_of_stages(stages, dtau, eps, vol, factor, n_load, jump=YIELD_JUMP) -> dict:
     """:func:`_events` of a shear path from its stage summaries (stage 0: the jam)."""
     measure = np.array([s.get("nonaffine_rms", np.nan) for s in stages[1:]], dtype=float)
     active = np.array([int(s.get("iterations", 1)) > 0 for s in stages[1:]], dtype=bool)
-    return _events(float(stages[0]["pressure_ext"]), dtau, eps, vol, measure, active, factor, n_load)
+    return _events(float(stages[0]["pressure_ext"]), dtau, eps, vol, measure, active, factor, n_load,
+                   jump)
 
 
-def _events(pressure, dtau, eps, vol, measure, active, factor, n_load) -> dict:
+def _events(pressure, dtau, eps, vol, measure, active, factor, n_load, jump=YIELD_JUMP) -> dict:
     """The shear summary's event figures (1-based steps, ``-1``: none; stresses over p)."""
     nan = float("nan")
     known = len(measure) and np.all(np.isfinite(measure))
-    k = detect_yield(dtau, measure, factor, moved=active) if known else None
+    k = detect_yield(dtau, eps, jump, moved=active)
+    first = detect_nonaffine_event(dtau, measure, factor, moved=active) if known else None
     c = contraction_onset(dtau, vol, moved=active)
     # the largest event of the loading branch (a ramp's way back is not where it yields)
     big, big_ratio = (largest_rearrangement(dtau[:n_load], measure[:n_load], moved=active[:n_load])
@@ -222,7 +293,8 @@ def _events(pressure, dtau, eps, vol, measure, active, factor, n_load) -> dict:
     ratio = lambda j: nan if j is None else float(dtau[j] / pressure)  # noqa: E731
     return {"shear_modulus": float(np.median(pre)) if len(pre) else nan,
             "shear_modulus_after_yield": float(np.median(post)) if len(post) else nan,
-            "yield_step": step(k), "yield_stress_ratio": ratio(k),
+            "yield_step": step(k), "yield_stress_ratio": ratio(k), "yield_jump": float(jump),
+            "nonaffine_event_step": step(first), "nonaffine_event_stress_ratio": ratio(first),
             "largest_rearrangement_step": step(big), "largest_rearrangement_stress_ratio": ratio(big),
             "largest_rearrangement_ratio": big_ratio,
             "contraction_step": step(c), "contraction_stress_ratio": ratio(c)}
@@ -264,8 +336,14 @@ class ShearSummary(ProtocolSummary):
     nonaffine_rms: list[float] | None = Field(None, description="Non-affine displacement of each step.")
     shear_modulus: float | None = Field(None, description="Median −dΔτ/dε before yield.")
     shear_modulus_after_yield: float | None = Field(None, description="Median −dΔτ/dε after yield.")
-    yield_step: int | None = None
-    yield_stress_ratio: float | None = None
+    yield_step: int | None = Field(None, description="Yield (strain-jump criterion, docs/physics.md).")
+    yield_stress_ratio: float | None = Field(None, description="Δτ/p at the yield step.")
+    yield_jump: float | None = Field(None, description="The criterion's k: a step yields when "
+                                     "−Δε/Δτ > k/G, G the elastic modulus of the path so far.")
+    nonaffine_event_step: int | None = Field(None, description="Diagnostic, not the yield: the first "
+                                             "step whose non-affine motion per unit stress step "
+                                             "exceeds yield_factor × its path median.")
+    nonaffine_event_stress_ratio: float | None = None
     largest_rearrangement_step: int | None = None
     largest_rearrangement_stress_ratio: float | None = None
     largest_rearrangement_ratio: float | None = None
@@ -277,9 +355,12 @@ class ShearParams(Parameters):
     component: str = Field("xy", pattern="^(xy|xz|yz)$", description="Shear component varied.")
     shear_cell: PluginField("cells") = Field(default_factory=lambda: {"kind": "variable"}, validate_default=True,
                                              description="Cell strategy during the shear steps.")
-    yield_factor: float = Field(5.0, gt=1, description="Yield: the first step whose non-affine "
-                                "displacement per unit stress step exceeds this many times the "
-                                "median over the path's steps.")
+    yield_jump: float = Field(10.0, gt=1, description="Yield: the first step whose compliance "
+                              "−Δε/Δτ exceeds this many times 1/G, G the elastic modulus of the path "
+                              "so far (the median step modulus of the steps before it).")
+    yield_factor: float = Field(5.0, gt=1, description="Diagnostic beside the yield (not the yield): "
+                                "the first step whose non-affine displacement per unit stress step "
+                                "exceeds this many times the median over the path's steps.")
     flow_strain: float = Field(0.3, gt=0, description="Stop ('flowed') beyond this shear strain.")
     reference: Literal["jammed", "spec"] = Field(
         "jammed", description="σ⁰, the stress the shear is added to: 'jammed' = the internal stress "
@@ -410,5 +491,6 @@ def _shear_summary(proto, results):
     out = {"shear_steps": int(len(eps)), "shear_stress": dtau.tolist(), "shear_strain": eps.tolist(),
            "volumetric_strain": vol.tolist(),
            "nonaffine_rms": [r.get("nonaffine_rms", np.nan) for r in results[1:]]}
-    out.update(_events_of_stages(results, dtau, eps, vol, proto.params.yield_factor, n_load))
+    out.update(_events_of_stages(results, dtau, eps, vol, proto.params.yield_factor, n_load,
+                                 proto.params.yield_jump))
     return ShearSummary(**out)
