@@ -39,7 +39,7 @@ import numpy as np
 from granular import shapes
 from granular.kernels import clip
 from granular.kernels.rotation import quat_to_matrix_np, random_quaternions
-from granular.overlap import overlap, packed
+from granular.geometry import overlap, packed
 
 SHAPES = [("cube", {}, "cube"), ("tetrahedron", {}, "tetrahedron"),
           ("octahedral", {"s": 0.75}, "truncated cube (s=0.75)")]

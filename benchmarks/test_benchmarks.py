@@ -20,7 +20,7 @@ def test_narrow_phase_pair(benchmark, shape, target):
     """Pair loop over 2000 overlapping pairs of one shape at V/V_p ≈ target (µs/pair = mean/2000)."""
     from granular import shapes
     from granular.kernels.rotation import random_quaternions
-    from granular.overlap import overlap
+    from granular.geometry import overlap
     from granular.potentials.overlap_volume import OverlapVolume
 
     sh = shapes.create(shape, **({"s": 0.75} if shape == "octahedral" else {}))

@@ -7,6 +7,10 @@ Quick use::
     result = granular.run(spec, out="run.h5")
     print(result.summary["density"])
 
+    cube = granular.shapes.create("cube")
+    granular.overlap(cube, [0, 0, 0], [1, 0, 0, 0], cube, [0.9, 0, 0], [1, 0, 0, 0]).volume   # 0.1
+    granular.overlap_many(cube, pos_a, quat_a, cube, pos_b, quat_b).volume              # (M,)
+
 Importing this package is cheap and changes no global state: numba, h5py,
 scipy and the plugins load only when something uses them.
 """
@@ -27,7 +31,11 @@ _LAZY = {
     "Observer": ("granular.loop", "Observer"),
     "read_result": ("granular.record", "read_result"),
     "State": ("granular.state", "State"),
-    "overlap": ("granular.overlap", "overlap"),
+    "overlap": ("granular.geometry", "overlap"),
+    "overlap_many": ("granular.geometry", "overlap_many"),
+    "OverlapResult": ("granular.geometry", "OverlapResult"),
+    "OverlapManyResult": ("granular.geometry", "OverlapManyResult"),
+    "geometry": ("granular.geometry", None),
     "registry": ("granular.registry", None),
     "shapes": ("granular.shapes", None),
     "sweep": ("granular.sweep", None),

@@ -12,7 +12,7 @@ import pytest
 from granular import shapes
 from granular.kernels import clip
 from granular.kernels.rotation import quat_to_matrix_np, random_quaternions
-from granular.overlap import overlap, packed
+from granular.geometry import overlap, packed
 
 SHAPES = [("cube", {}), ("tetrahedron", {}), ("octahedron", {}), ("dodecahedron", {}), ("icosahedron", {}),
           ("octahedral", {"s": 0.25}), ("octahedral", {"s": 0.5}), ("octahedral", {"s": 0.75})]

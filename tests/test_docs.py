@@ -135,7 +135,7 @@ def test_mkdocs_build_strict(tmp_path):
         assert (site / page).exists(), page
     api = (site / "api" / "index.html").read_text(encoding="utf-8")
     for name in ("granular.spec.RunSpec", "granular.simulation.Simulation", "granular.state.State",
-                 "granular.overlap.overlap", "granular.shapes.create", "granular.shapes.base.Shape",
+                 "granular.geometry.overlap", "granular.shapes.create", "granular.shapes.base.Shape",
                  "granular.potentials.base.Potential", "granular.cells.base.Cell",
                  "granular.optimizers.base.Optimizer", "granular.optimizers.base.Problem",
                  "granular.protocols.base.Protocol", "granular.broadphase.base.BroadPhase",

@@ -3,7 +3,7 @@
 * ``∂V/∂t`` and ``∂V/∂ω`` against central differences (rotation ``q → exp(δω) ⊗ q``);
 * force and angular-momentum balance of one pair;
 * the pair-loop kernel (through :class:`OverlapVolume`) against a sum of
-  :func:`granular.overlap.overlap` calls in a small triclinic periodic cell;
+  :func:`granular.geometry.overlap` calls in a small triclinic periodic cell;
 * forces, torques and virial against finite differences of ``U``.  Under the
   homogeneous deformation ``r → (I + ε) r``, ``h → (I + ε) h`` at fixed
   orientations every branch vector maps as ``d → (I + ε) d``, so
@@ -18,7 +18,7 @@ import pytest
 
 from granular import shapes
 from granular.kernels.rotation import random_quaternions
-from granular.overlap import overlap
+from granular.geometry import overlap
 from granular.potentials.overlap_volume import OverlapVolume
 
 SHAPES = [("cube", {}), ("tetrahedron", {}), ("octahedron", {}), ("dodecahedron", {}), ("icosahedron", {}),

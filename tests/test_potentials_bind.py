@@ -11,7 +11,7 @@ from granular.enthalpy import EnthalpyProblem
 from granular.kernels.pairs import radial_contacts, radial_pairs
 from granular.kernels.rotation import random_quaternions
 from granular.kernels.spheres import harmonic_contacts, harmonic_law, harmonic_pairs
-from granular.overlap import is_polyhedron, overlap
+from granular.geometry import is_polyhedron, overlap
 from granular.potentials.base import BoundPotential, Polyhedral, Potential, Spherical, bound
 from granular.state import State
 

@@ -292,7 +292,7 @@ class FaceContacts(Analysis):
 
     def compute(self, data: AnalysisInput) -> dict:
         from ..kernels.rotation import quat_to_matrix_np
-        from ..overlap import is_polyhedron
+        from ..geometry import is_polyhedron
 
         st = data.state
         poly = np.array([bool(getattr(s, "has_orientation", False)) and is_polyhedron(s) for s in st.shapes],

@@ -27,7 +27,7 @@ class Polyhedral(Protocol):
     """A convex polyhedron as the clip kernel reads it (body frame, centroid at the origin).
 
     Shapes satisfy it structurally (no base class needed): any object with these
-    attributes is accepted by :func:`granular.overlap.overlap` and the
+    attributes is accepted by :func:`granular.geometry.overlap` and the
     overlap-volume potential.
 
     Attributes

@@ -31,7 +31,7 @@ class BoundOverlapVolume(BoundPotential):
 
     def _tables(self, potential, shapes, species) -> dict:
         from ..kernels import clip
-        from ..overlap import packed
+        from ..geometry import packed
 
         packs = [packed(s) for s in shapes]
         t = clip.pack_species(packs)
