@@ -9,6 +9,9 @@ from __future__ import annotations
 
 import numba
 
+#: numba's parallel range, for kernels compiled with ``jit(parallel=True)``.
+prange = numba.prange
+
 #: Options for every cached kernel.  ``fastmath`` is off on purpose: the
 #: clipper's sign tests and the line search need strict IEEE float64.
 JIT_OPTIONS = dict(cache=True, fastmath=False, nogil=True, error_model="numpy")
@@ -18,7 +21,7 @@ INLINE_OPTIONS = dict(cache=True, fastmath=False, nogil=True,
                       error_model="numpy", inline="always")
 
 
-def jit(func=None, *, inline: bool = False, cache: bool = True):
+def jit(func=None, *, inline: bool = False, cache: bool = True, parallel: bool = False):
     """Compile ``func`` with granular's numba options.
 
     Parameters
@@ -31,10 +34,100 @@ def jit(func=None, *, inline: bool = False, cache: bool = True):
         Cache the compiled code on disk.  Pass ``False`` for a function that
         takes a jitted function as an argument (a pair law lifted by
         :mod:`granular.kernels.pairs`): numba cannot cache those.
+    parallel : bool
+        Compile ``numba.prange`` loops for numba's thread pool.  Only for loops
+        whose iterations write disjoint outputs (no reductions across
+        iterations), so that the result does not depend on the thread count;
+        the thread count is set per call with :func:`threads`.
     """
     opts = INLINE_OPTIONS if inline else JIT_OPTIONS
     if not cache:
         opts = {**opts, "cache": False}
+    if parallel:
+        opts = {**opts, "parallel": True}
     if func is None:
         return lambda f: numba.njit(**opts)(f)
     return numba.njit(**opts)(func)
+
+
+#: Environment variable read by :func:`thread_count` (and so by ``granular run``).
+THREADS_ENV = "GRANULAR_THREADS"
+
+
+def thread_count(requested: int | None = None) -> int | None:
+    """The number of threads asked for: ``requested``, else ``$GRANULAR_THREADS``, else ``None``.
+
+    ``None`` means numba's own default (``NUMBA_NUM_THREADS``, all cores unless
+    the environment says otherwise; sweep workers set it to 1).
+
+    Raises
+    ------
+    ValueError
+        ``requested`` or ``$GRANULAR_THREADS`` is not a positive integer.
+    """
+    import os
+
+    if requested is None:
+        raw = os.environ.get(THREADS_ENV, "").strip()
+        if not raw:
+            return None
+        try:
+            requested = int(raw)
+        except ValueError:
+            raise ValueError(f"{THREADS_ENV}={raw!r}: expected a positive integer") from None
+        source = THREADS_ENV
+    else:
+        source = "threads"
+    if isinstance(requested, bool) or int(requested) != requested or requested < 1:
+        raise ValueError(f"{source}: expected a positive integer, got {requested!r}")
+    return int(requested)
+
+
+class threads:
+    """Context manager: numba's parallel kernels use ``n`` threads inside the block.
+
+    ``n`` is capped at ``numba.config.NUMBA_NUM_THREADS`` (the size of numba's
+    pool); ``None`` leaves the current setting.  The previous count is restored
+    on exit.  numba's setting is per calling thread, so the block affects
+    nothing outside it.  Results never depend on ``n``: every parallel kernel
+    writes per-item outputs and reduces them serially in item order.
+
+    Examples
+    --------
+    >>> from granular._numba import threads
+    >>> with threads(1):
+    ...     pass  # evaluations here run on one thread
+    """
+
+    def __init__(self, n: int | None = None):
+        self.n = thread_count(n) if n is not None else None
+        self._prev = None
+
+    def __enter__(self):
+        if self.n is not None:
+            self._prev = numba.get_num_threads()
+            numba.set_num_threads(min(self.n, numba.config.NUMBA_NUM_THREADS))
+        return self
+
+    def __exit__(self, *exc):
+        if self._prev is not None:
+            numba.set_num_threads(self._prev)
+            self._prev = None
+        return False
+
+
+def quiet_thread_wait() -> None:
+    """Let idle OpenMP threads sleep instead of spinning (``OMP_WAIT_POLICY=PASSIVE``).
+
+    For programs (``granular run`` calls it before its first evaluation), never
+    on import: it sets the environment variable only where it is unset, and it
+    takes effect only if numba's OpenMP pool has not started yet.  On a shared
+    machine spinning threads burn the CPU that the other threads of the same
+    pair loop need: measured on the 2-core development machine at load ≈ 12,
+    one evaluation of 1600 jammed tetrahedra on 2 threads cost 64 ms wall and
+    20 ms CPU with spinning threads, 29 ms wall and 10 ms CPU with passive ones
+    (docs/performance.md).
+    """
+    import os
+
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")

@@ -73,8 +73,13 @@ def cmd_run(args) -> int:
         out = args.out
         if out is not None:
             check_writable(out)
+    from ._numba import quiet_thread_wait, thread_count, threads
+
+    n_threads = thread_count(args.threads)
     sim = Simulation(spec)
-    result = sim.run(out=out, progress=not args.quiet, resume=bool(args.resume))
+    quiet_thread_wait()
+    with threads(n_threads):
+        result = sim.run(out=out, progress=not args.quiet, resume=bool(args.resume))
     s = result.summary
     if s.get("warning"):
         print(f"granular: warning: {s['warning']}", file=sys.stderr)
@@ -141,6 +146,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--resume", metavar="RUN.h5", help="continue the unfinished run in this file")
     r.add_argument("--quiet", action="store_true", help="no progress display")
     r.add_argument("--json", action="store_true", help="print the summary as one JSON line (last line)")
+    r.add_argument("--threads", type=int, metavar="N",
+                   help="threads of the parallel pair loop (default: $GRANULAR_THREADS, else all "
+                        "cores); the result is the same for any N")
     r.set_defaults(func=cmd_run)
     an = sub.add_parser("analyze", help="run analyses on a saved run and store them in the file")
     an.add_argument("run", metavar="RUN.h5")

@@ -50,7 +50,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .._numba import jit
+from .._numba import jit, prange
 from .pairs import add_pair, add_pair_torques
 from .rotation import quat_to_matrix
 
@@ -733,6 +733,147 @@ def pair_overlap(voff, verts, foff, normals, offsets, goff, gvmap, gnbr, gflab,
                        dvec[0], dvec[1], dvec[2], pos, nbr, flab, sd, idx, out)
 
 
+#: Columns of the per-pair results of :func:`pair_clip_results`:
+#: ``[V, ∂V/∂t_B (3), ∂V/∂ω_A (3), ∂V/∂ω_B (3)]``.
+PAIR_RESULT_SIZE = 10
+
+#: Pairs per work item of :func:`pair_clip_results` (fixed, so that the split of the
+#: work never depends on the thread count; each item allocates its own clip buffers).
+PAIR_CHUNK = 256
+
+
+@jit(parallel=True)
+def rotate_species_parallel(voff, verts, foff, normals, species, orientations, rv, rn):
+    """:func:`rotate_species` with the grains shared among numba's threads (same numbers)."""
+    n = species.shape[0]
+    for g in prange(n):
+        s = species[g]
+        R = quat_to_matrix(orientations[g])
+        v0 = voff[s]
+        for v in range(voff[s + 1] - v0):
+            x = verts[v0 + v, 0]
+            y = verts[v0 + v, 1]
+            z = verts[v0 + v, 2]
+            rv[g, v, 0] = R[0, 0] * x + R[0, 1] * y + R[0, 2] * z
+            rv[g, v, 1] = R[1, 0] * x + R[1, 1] * y + R[1, 2] * z
+            rv[g, v, 2] = R[2, 0] * x + R[2, 1] * y + R[2, 2] * z
+        f0 = foff[s]
+        for f in range(foff[s + 1] - f0):
+            x = normals[f0 + f, 0]
+            y = normals[f0 + f, 1]
+            z = normals[f0 + f, 2]
+            rn[g, f, 0] = R[0, 0] * x + R[0, 1] * y + R[0, 2] * z
+            rn[g, f, 1] = R[1, 0] * x + R[1, 1] * y + R[1, 2] * z
+            rn[g, f, 2] = R[2, 0] * x + R[2, 1] * y + R[2, 2] * z
+
+
+@jit(parallel=True)
+def pair_clip_results(voff, foff, offsets, goff, gvmap, gnbr, gflab, sp_radius, species, positions,
+                      cell, pair_i, pair_j, pair_shift, rv, rn, rin, res, status):
+    """Narrow phase of every candidate pair, in parallel; per-pair outputs only.
+
+    For pair ``k``: bounding-sphere check, centroid-line separating axis,
+    face-normal separating-axis test, clip of grain ``i`` by the planes of ``j``.
+    Work items are fixed chunks of :data:`PAIR_CHUNK` pairs shared among numba's
+    threads; each pair's numbers are computed by the same code whatever the
+    thread, so they do not depend on the thread count.
+
+    Parameters
+    ----------
+    voff, foff, offsets, goff, gvmap, gnbr, gflab
+        Species tables (:func:`pack_species`).
+    sp_radius : (S,) float64
+        Circumradius of each species.
+    species, positions, cell, pair_i, pair_j, pair_shift
+        As :func:`overlap_pair_loop`.
+    rv, rn : (N, Vmax, 3), (N, Fmax, 3) float64
+        Lab-frame vertices and normals (:func:`rotate_species`).
+    rin : (S,) float64
+        In-radii (:func:`species_inradius`).
+    res : (M, 10) float64
+        Written for pairs with ``status 1``: ``[V, ∂V/∂t_B, ∂V/∂ω_A, ∂V/∂ω_B]``.
+    status : (M,) int8
+        Written: 0 no overlap, 1 ``V > 0``, 2 the clip overflowed its buffers.
+    """
+    m = pair_i.shape[0]
+    fmax = _species_max(foff)
+    gmax = _species_max(goff)
+    cap = 4 * (gmax + 4 * fmax) + 64
+    nchunk = (m + PAIR_CHUNK - 1) // PAIR_CHUNK
+    for c in prange(nchunk):
+        pos = np.empty((cap, 3))
+        nbr = np.empty((cap, 3), dtype=np.int64)
+        flab = np.empty((cap, 3), dtype=np.int64)
+        sd = np.empty(cap)
+        idx = np.empty((cap, 3), dtype=np.int64)
+        pdb = np.empty(fmax)
+        key = np.empty(fmax)
+        order = np.empty(fmax, dtype=np.int64)
+        out = np.empty(RESULT_SIZE)
+        k0 = c * PAIR_CHUNK
+        k1 = min(m, k0 + PAIR_CHUNK)
+        for k in range(k0, k1):
+            status[k] = 0
+            i = pair_i[k]
+            j = pair_j[k]
+            si = species[i]
+            sj = species[j]
+            n0 = pair_shift[k, 0]
+            n1 = pair_shift[k, 1]
+            n2 = pair_shift[k, 2]
+            dx = positions[j, 0] - positions[i, 0] + (cell[0, 0] * n0 + cell[0, 1] * n1 + cell[0, 2] * n2)
+            dy = positions[j, 1] - positions[i, 1] + (cell[1, 0] * n0 + cell[1, 1] * n1 + cell[1, 2] * n2)
+            dz = positions[j, 2] - positions[i, 2] + (cell[2, 0] * n0 + cell[2, 1] * n1 + cell[2, 2] * n2)
+            rr = sp_radius[si] + sp_radius[sj]
+            d2 = dx * dx + dy * dy + dz * dz
+            if d2 >= rr * rr:
+                continue
+            # Cheapest separating axis first: the centroid line.  If the supports of A along
+            # u = d/|d| and of B along -u do not reach each other, the pair is separated (any
+            # axis is a valid separating axis; strict "<" keeps touching pairs).  Rejects about
+            # half of the pairs whose bounding spheres overlap, at one dot product per vertex.
+            if d2 > 0.0:
+                inv = 1.0 / np.sqrt(d2)
+                ux = dx * inv
+                uy = dy * inv
+                uz = dz * inv
+                ha = -np.inf
+                for v in range(voff[si + 1] - voff[si]):
+                    t = rv[i, v, 0] * ux + rv[i, v, 1] * uy + rv[i, v, 2] * uz
+                    if t > ha:
+                        ha = t
+                hb = -np.inf
+                for v in range(voff[sj + 1] - voff[sj]):
+                    t = -(rv[j, v, 0] * ux + rv[j, v, 1] * uy + rv[j, v, 2] * uz)
+                    if t > hb:
+                        hb = t
+                if ha + hb < d2 * inv:
+                    continue
+            nord = separating_test(rv, rn, offsets,
+                                   i, voff[si + 1] - voff[si], foff[si], foff[si + 1] - foff[si],
+                                   sp_radius[si], rin[si],
+                                   j, voff[sj + 1] - voff[sj], foff[sj], foff[sj + 1] - foff[sj],
+                                   sp_radius[sj], rin[sj],
+                                   dx, dy, dz, pdb, key, order)
+            if nord < 0:
+                continue
+            st = clip_reduce(rv, i, voff[si + 1] - voff[si], gvmap, gnbr, gflab, goff[si],
+                             goff[si + 1] - goff[si], rn, j, pdb, order, nord,
+                             dx, dy, dz, pos, nbr, flab, sd, idx, out)
+            if st != 0:
+                status[k] = 2
+                continue
+            if not out[0] > 0.0:
+                continue
+            status[k] = 1
+            res[k, 0] = out[0]
+            res[k, 1] = out[1]
+            res[k, 2] = out[2]
+            res[k, 3] = out[3]
+            for q in range(6):
+                res[k, 4 + q] = out[7 + q]
+
+
 @jit
 def overlap_pair_loop(voff, verts, foff, normals, offsets, goff, gvmap, gnbr, gflab,
                       sp_volume, sp_radius, species, positions, orientations, cell,
@@ -788,22 +929,17 @@ def overlap_pair_loop(voff, verts, foff, normals, offsets, goff, gvmap, gnbr, gf
     m = pair_i.shape[0]
     vmax = _species_max(voff)
     fmax = _species_max(foff)
-    gmax = _species_max(goff)
     rv = np.empty((n, vmax, 3))
     rn = np.empty((n, fmax, 3))
-    rotate_species(voff, verts, foff, normals, species, orientations, rv, rn)
+    rotate_species_parallel(voff, verts, foff, normals, species, orientations, rv, rn)
     rin = species_inradius(foff, offsets)
-    cap = 4 * (gmax + 4 * fmax) + 64
-    pos = np.empty((cap, 3))
-    nbr = np.empty((cap, 3), dtype=np.int64)
-    flab = np.empty((cap, 3), dtype=np.int64)
-    sd = np.empty(cap)
-    idx = np.empty((cap, 3), dtype=np.int64)
-    pdb = np.empty(fmax)
-    key = np.empty(fmax)
-    order = np.empty(fmax, dtype=np.int64)
-    res = np.zeros(RESULT_SIZE)
+    # per-pair clip results, in parallel over chunks of pairs (disjoint outputs) ...
+    res = np.empty((m, PAIR_RESULT_SIZE))
+    status = np.empty(m, dtype=np.int8)
+    pair_clip_results(voff, foff, offsets, goff, gvmap, gnbr, gflab, sp_radius, species, positions,
+                      cell, pair_i, pair_j, pair_shift, rv, rn, rin, res, status)
 
+    # ... then accumulated serially in pair order: the sums do not depend on the thread count
     forces = np.zeros((n, 3))
     torques = np.zeros((n, 3))
     virial = np.zeros((3, 3))
@@ -816,6 +952,12 @@ def overlap_pair_loop(voff, verts, foff, normals, offsets, goff, gvmap, gnbr, gf
     bulk = 0.0
     nover = 0
     for k in range(m):
+        st = status[k]
+        if st == 0:
+            continue
+        if st == 2:
+            nover += 1
+            continue
         i = pair_i[k]
         j = pair_j[k]
         si = species[i]
@@ -826,58 +968,18 @@ def overlap_pair_loop(voff, verts, foff, normals, offsets, goff, gvmap, gnbr, gf
         dx = positions[j, 0] - positions[i, 0] + (cell[0, 0] * n0 + cell[0, 1] * n1 + cell[0, 2] * n2)
         dy = positions[j, 1] - positions[i, 1] + (cell[1, 0] * n0 + cell[1, 1] * n1 + cell[1, 2] * n2)
         dz = positions[j, 2] - positions[i, 2] + (cell[2, 0] * n0 + cell[2, 1] * n1 + cell[2, 2] * n2)
-        rr = sp_radius[si] + sp_radius[sj]
-        d2 = dx * dx + dy * dy + dz * dz
-        if d2 >= rr * rr:
-            continue
-        # Cheapest separating axis first: the centroid line.  If the supports of A along
-        # u = d/|d| and of B along -u do not reach each other, the pair is separated (any
-        # axis is a valid separating axis; strict "<" keeps touching pairs).  Rejects about
-        # half of the pairs whose bounding spheres overlap, at one dot product per vertex.
-        if d2 > 0.0:
-            inv = 1.0 / np.sqrt(d2)
-            ux = dx * inv
-            uy = dy * inv
-            uz = dz * inv
-            ha = -np.inf
-            for v in range(voff[si + 1] - voff[si]):
-                t = rv[i, v, 0] * ux + rv[i, v, 1] * uy + rv[i, v, 2] * uz
-                if t > ha:
-                    ha = t
-            hb = -np.inf
-            for v in range(voff[sj + 1] - voff[sj]):
-                t = -(rv[j, v, 0] * ux + rv[j, v, 1] * uy + rv[j, v, 2] * uz)
-                if t > hb:
-                    hb = t
-            if ha + hb < d2 * inv:
-                continue
-        nord = separating_test(rv, rn, offsets,
-                               i, voff[si + 1] - voff[si], foff[si], foff[si + 1] - foff[si],
-                               sp_radius[si], rin[si],
-                               j, voff[sj + 1] - voff[sj], foff[sj], foff[sj + 1] - foff[sj],
-                               sp_radius[sj], rin[sj],
-                               dx, dy, dz, pdb, key, order)
-        if nord < 0:
-            continue
-        st = clip_reduce(rv, i, voff[si + 1] - voff[si], gvmap, gnbr, gflab, goff[si], goff[si + 1] - goff[si], rn, j, pdb, order, nord,
-                         dx, dy, dz, pos, nbr, flab, sd, idx, res)
-        if st != 0:
-            nover += 1
-            continue
-        vol = res[0]
-        if not vol > 0.0:
-            continue
+        vol = res[k, 0]
         vp = 0.5 * (sp_volume[si] + sp_volume[sj])
         energy += 0.25 * modulus * vol * vol / vp
         c = 0.5 * modulus * vol / vp
         # force on B (= j) is −c ∂V/∂t_B; on A (= i) the opposite
-        fx = -c * res[1]
-        fy = -c * res[2]
-        fz = -c * res[3]
+        fx = -c * res[k, 1]
+        fy = -c * res[k, 2]
+        fz = -c * res[k, 3]
         add_pair(forces, virial, i, j, fx, fy, fz, dx, dy, dz)
         # torques −c ∂V/∂ω about each centroid (x − c·r and x + (−c)·r are the same IEEE number)
-        add_pair_torques(torques, i, j, -c * res[7], -c * res[8], -c * res[9],
-                         -c * res[10], -c * res[11], -c * res[12])
+        add_pair_torques(torques, i, j, -c * res[k, 4], -c * res[k, 5], -c * res[k, 6],
+                         -c * res[k, 7], -c * res[k, 8], -c * res[k, 9])
         pair_volume[k] = vol
         pair_force[k, 0] = fx
         pair_force[k, 1] = fy
@@ -885,7 +987,7 @@ def overlap_pair_loop(voff, verts, foff, normals, offsets, goff, gvmap, gnbr, gf
         ncont += 1
         fsum += np.sqrt(fx * fx + fy * fy + fz * fz)
         # Gauss-Newton normal stiffness ½ Y |∂V/∂t|² / V_p (for the preconditioner only)
-        kc = 0.5 * modulus * (res[1] * res[1] + res[2] * res[2] + res[3] * res[3]) / vp
+        kc = 0.5 * modulus * (res[k, 1] * res[k, 1] + res[k, 2] * res[k, 2] + res[k, 3] * res[k, 3]) / vp
         stiffness[i] += kc
         stiffness[j] += kc
         bulk += kc * (dx * dx + dy * dy + dz * dz)

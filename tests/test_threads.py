@@ -1,0 +1,132 @@
+"""Parallel pair loop: the same numbers for any thread count, and the thread setting."""
+from __future__ import annotations
+
+import numba
+import numpy as np
+import pytest
+
+from conftest import run_cli, write_json
+from granular._numba import THREADS_ENV, thread_count, threads
+from granular.kernels import clip
+from granular.kernels.rotation import random_quaternions
+from granular.shapes import create
+
+two_threads = pytest.mark.skipif(numba.config.NUMBA_NUM_THREADS < 2,
+                                 reason="numba's pool has one thread on this machine")
+
+
+def _scene(n=260, seed=3):
+    """Two species (cube, tetrahedron) of overlapping grains in a box: many chunks of pairs."""
+    rng = np.random.default_rng(seed)
+    shapes = [create("cube"), create("tetrahedron")]
+    sp = clip.pack_species([clip.pack_shape(s) for s in shapes])
+    species = rng.integers(0, 2, n).astype(np.int64)
+    box = 1.15 * n ** (1 / 3)
+    pos = rng.uniform(0, box, (n, 3))
+    ori = random_quaternions(rng, n)
+    d = pos[None, :, :] - pos[:, None, :]
+    i, j = np.nonzero(np.triu(np.einsum("ijk,ijk->ij", d, d) < 2.0 ** 2, 1))
+    args = (sp["voff"], sp["verts"], sp["foff"], sp["normals"], sp["offsets"], sp["goff"], sp["gvmap"],
+            sp["gnbr"], sp["gflab"], np.array([s.volume for s in shapes]),
+            np.array([s.circumradius for s in shapes]), species, pos, ori, np.eye(3) * 1e3,
+            i.astype(np.int64), j.astype(np.int64), np.zeros((len(i), 3)), 1.0)
+    return args, sp
+
+
+def _bytes(out):
+    return [np.asarray(v).tobytes() for v in out]
+
+
+@two_threads
+def test_pair_loop_identical_for_one_and_two_threads():
+    args, _ = _scene()
+    m = len(args[15])
+    assert m > 4 * clip.PAIR_CHUNK          # the work really is split into several items
+    with threads(1):
+        one = clip.overlap_pair_loop(*args)
+    with threads(2):
+        two = clip.overlap_pair_loop(*args)
+    assert one[4] > 100                      # contacts
+    assert _bytes(one) == _bytes(two)
+
+
+def test_pair_loop_matches_the_single_pair_kernel():
+    """Each pair's volume and force from the parallel loop is bit for bit the single-pair clip's."""
+    args, sp = _scene(n=120)
+    (voff, verts, foff, normals, offsets, goff, gvmap, gnbr, gflab, vol, _, species, pos, ori, _,
+     pi, pj, _, modulus) = args
+    e, forces, torques, virial, nc, fsum, pv, pf, nover, stiff, bulk = clip.overlap_pair_loop(*args)
+    assert nover == 0 and nc > 20
+    out = np.zeros(clip.RESULT_SIZE)
+    energy = 0.0
+    f_ref = np.zeros_like(forces)
+    for k in range(len(pi)):
+        a, b = pi[k], pj[k]
+        clip.pair_overlap(voff, verts, foff, normals, offsets, goff, gvmap, gnbr, gflab,
+                          species[a], ori[a], species[b], ori[b], pos[b] - pos[a], out)
+        assert out[0] == pv[k] or (not out[0] > 0 and pv[k] == 0.0)
+        if out[0] > 0:
+            vp = 0.5 * (vol[species[a]] + vol[species[b]])
+            c = 0.5 * modulus * out[0] / vp
+            assert pf[k].tolist() == [-c * out[1], -c * out[2], -c * out[3]]
+            energy += 0.25 * modulus * out[0] ** 2 / vp
+            f_ref[b] += pf[k]
+            f_ref[a] -= pf[k]
+    assert e == energy                      # same pair order, same sums
+    assert forces.tobytes() == f_ref.tobytes()
+
+
+@two_threads
+def test_run_identical_for_one_and_two_threads():
+    """A whole jamming run of polyhedra: the final state is the same bytes on 1 and 2 threads."""
+    from granular.simulation import Simulation
+
+    spec = {"seed": 4, "grains": [{"shape": {"kind": "cube"}, "count": 40}],
+            "stress": {"pressure": 1e-3}, "initial": {"kind": "random", "density": 0.2},
+            "convergence": {"force": 1e-5, "stress": 1e-5}}
+    states = []
+    for n in (1, 2):
+        with threads(n):
+            r = Simulation(spec).run()
+        st = r.state
+        states.append((st.fractional.tobytes(), st.cell.tobytes(), st.orientations.tobytes(),
+                       r.summary["iterations"], r.summary["evaluations"]))
+        assert r.summary["iterations"] > 20
+    assert states[0] == states[1]
+
+
+def test_threads_restores_the_previous_count():
+    before = numba.get_num_threads()
+    with threads(1):
+        assert numba.get_num_threads() == 1
+    assert numba.get_num_threads() == before
+    with threads(None):
+        assert numba.get_num_threads() == before
+    with threads(10 ** 6):                   # capped at numba's pool
+        assert numba.get_num_threads() == numba.config.NUMBA_NUM_THREADS
+    assert numba.get_num_threads() == before
+
+
+def test_thread_count_sources(monkeypatch):
+    monkeypatch.delenv(THREADS_ENV, raising=False)
+    assert thread_count() is None
+    assert thread_count(3) == 3
+    monkeypatch.setenv(THREADS_ENV, "2")
+    assert thread_count() == 2
+    assert thread_count(1) == 1              # the argument wins over the environment
+    for bad in (0, -1, 1.5, True):
+        with pytest.raises(ValueError, match="threads"):
+            thread_count(bad)
+    monkeypatch.setenv(THREADS_ENV, "many")
+    with pytest.raises(ValueError, match=THREADS_ENV):
+        thread_count()
+
+
+def test_cli_refuses_a_bad_thread_count(tmp_path, monkeypatch):
+    spec = write_json(tmp_path / "s.json", {"seed": 1, "grains": [{"shape": {"kind": "sphere"}, "count": 4}],
+                                            "stress": {"pressure": 1e-3}})
+    proc = run_cli("run", spec, "--threads", "0", "--quiet")
+    assert proc.returncode == 2 and "threads" in proc.stderr and "Traceback" not in proc.stderr
+    monkeypatch.setenv(THREADS_ENV, "zero")
+    proc = run_cli("run", spec, "--quiet")
+    assert proc.returncode == 2 and THREADS_ENV in proc.stderr and "Traceback" not in proc.stderr
