@@ -128,3 +128,135 @@ def test_shear_steps_reach_the_cauchy_stress():
     for st in r.stages[1:]:
         sigma, t, p = np.array(st["stress_int"]), np.array(st["deviatoric_ext"]), st["pressure_ext"]
         assert np.max(np.abs(sigma - p * np.eye(3) - t)) / p < 1e-8, st["label"]
+
+
+# --------------------------------------------------------------------------- overlap-free density
+def _pair_state(shape_a, shape_b, d, qb=(1.0, 0.0, 0.0, 0.0), L=10.0):
+    from granular.state import State
+
+    cell = L * np.eye(3)
+    frac = np.array([[0.0, 0.0, 0.0], np.asarray(d, dtype=float) / L])
+    oriented = shape_a.has_orientation if hasattr(shape_a, "has_orientation") else True
+    q = np.array([[1.0, 0.0, 0.0, 0.0], qb]) if oriented else None
+    shapes = [shape_a] if shape_b is shape_a else [shape_a, shape_b]
+    species = [0, 0] if shape_b is shape_a else [0, 1]
+    return State(cell, frac, q, np.array(species), shapes)
+
+
+@pytest.mark.parametrize("d, qb, expected", [
+    ((0.9, 0.0, 0.0), (1.0, 0, 0, 0), 1 / 0.9),                       # face to face
+    ((0.6, 0.8, 0.3), (1.0, 0, 0, 0), 1.25),                           # aligned, off-axis: 1/max|d_i|
+    ((1.0, 0.0, 0.0), (np.cos(np.pi / 8), 0, 0, np.sin(np.pi / 8)),    # B turned 45° about z: its
+     0.5 + np.sqrt(0.5)),                                              # edge meets A's face at 0.5 + √2/2
+])
+def test_overlap_free_expansion_of_a_cube_pair_is_the_analytic_one(d, qb, expected):
+    from granular import registry, shapes
+    from granular.analyses.overlap_free import overlap_free_expansion
+
+    cube = shapes.create("cube")
+    pot = registry.create("potentials", {"kind": "overlap-volume"})
+    st = _pair_state(cube, cube, d, qb)
+    r = overlap_free_expansion(st, pot)
+    assert r["overlapping_pairs"] == 1
+    assert r["scale"] == pytest.approx(expected, rel=1e-10)
+    assert r["scale_lower"] < r["scale"]
+
+
+def test_overlap_free_expansion_of_spheres_and_of_a_packing():
+    from granular import registry, shapes
+    from granular.analyses.base import AnalysisInput
+    from granular.analyses.overlap_free import OverlapFreeDensity, overlap_free_expansion
+
+    small, large = shapes.create("sphere", diameter=1.0), shapes.create("sphere", diameter=1.4)
+    pot = registry.create("potentials", {"kind": "harmonic"})
+    st = _pair_state(small, large, (0.6, 0.8, 0.0))                   # r = 1, σ = 1.2
+    assert overlap_free_expansion(st, pot)["scale"] == pytest.approx(1.2, rel=1e-10)
+    # a jammed packing: after the expansion nothing overlaps, just before it something does
+    spec = RunSpec.from_data(sphere_spec(16, 16, seed=3, pressure=1e-2))
+    r = granular.run(spec)
+    sim_pot = registry.create("potentials", {"kind": "harmonic"})
+    out = OverlapFreeDensity().compute(AnalysisInput(r.state, sim_pot, 1e-2, np.zeros((3, 3))))
+    assert out["overlapping_pairs"] == r.summary["n_contacts"]
+    assert 1.0 < out["expansion"] < 1.1
+    assert out["density_overlap_free"] == pytest.approx(r.summary["density"] / out["expansion"] ** 3)
+    # every contact is removed at λ and not before: the largest σ_ij / r over the contacts
+    from granular.contacts import state_contacts
+
+    c = state_contacts(r.state, sim_pot)
+    ratio = (c.overlap + np.linalg.norm(c.branch, axis=1)) / np.linalg.norm(c.branch, axis=1)
+    assert out["expansion"] == pytest.approx(ratio.max(), rel=1e-10)
+
+
+# --------------------------------------------------------------------------- φ_J fit forms
+def test_jamming_density_forms_recover_constructed_ladders():
+    from granular.protocols.ladder import jamming_density_forms
+
+    p = np.array([1e-4, 1e-5, 1e-6, 1e-7])
+    # φ linear in the depth, depth ~ p^0.5 (face contacts): every form gives φ_J
+    depth = 0.05 * (p / 1e-4) ** 0.5
+    f = jamming_density_forms(depth, 0.63 + 0.5 * depth, p)
+    for key in ("linear", "two_lowest", "quadratic", "power"):
+        assert f[key] == pytest.approx(0.63, abs=1e-9), key
+    assert f["power_exponent"] == pytest.approx(0.5, rel=1e-4)
+    # φ = φ_J + a p^b with b = 0.2 (vertex contacts), three points: the power form is exact,
+    # the line in a depth ~ p^0.5 is not
+    p3 = p[:3]
+    phi = 0.66 + 0.12 * (p3 / 1e-4) ** 0.2
+    f = jamming_density_forms(0.05 * (p3 / 1e-4) ** 0.5, phi, p3)
+    assert f["power"] == pytest.approx(0.66, abs=1e-7)
+    assert f["power_exponent"] == pytest.approx(0.2, rel=1e-4)
+    assert abs(f["linear"] - 0.66) > 0.01
+    # a curved φ(δ): the quadratic is exact, the linear forms miss
+    d = np.array([0.06, 0.03, 0.01])
+    f = jamming_density_forms(d, 0.63 + 0.4 * d + 3.0 * d ** 2, p3)
+    assert f["quadratic"] == pytest.approx(0.63, abs=1e-12)
+    assert f["two_lowest"] == pytest.approx(0.63 - 3.0 * 0.03 * 0.01, abs=1e-12)
+
+
+def test_ladder_summary_quotes_the_spread_of_fit_forms():
+    """A sphere ladder (3 pressures): the summary holds the four forms, and the systematic
+    error is half their spread."""
+    spec = RunSpec.from_data(sphere_spec(16, 16, seed=3, pressure=1e-2, protocol={
+        "kind": "pressure-ladder", "factor": 0.1, "steps": 2, "fit_points": 3}))
+    s = granular.run(spec).summary
+    forms = [s["jamming_density"], s["jamming_density_two_lowest"], s["jamming_density_quadratic"],
+             s["jamming_density_power"]]
+    assert s["fit_forms"] == 4 and all(np.isfinite(forms))
+    assert s["jamming_density_systematic"] == pytest.approx(0.5 * (max(forms) - min(forms)))
+    assert s["jamming_density_systematic"] > 0
+
+
+# --------------------------------------------------------------------------- T, two readings
+def test_translational_order_literal_reading_has_a_floor_of_one_third_the_paper_reading_not():
+    """Hard spheres placed at random without overlap (φ ≈ 0.1): g = 0 below contact, g ≈ 1
+    beyond.  The literal window [R_min, 4 R_min], R_min the radius, spends a third of its
+    length on the empty shell (T ≥ 1/3); the paper-comparable one, R_min the contact
+    distance, starts at contact and gives little more than the counting-noise floor."""
+    from granular import registry, shapes
+    from granular.analyses.base import AnalysisInput
+    from granular.analyses.structure import (TranslationalOrder, ideal_gas_abs_deviation,
+                                             radial_distribution, translational_order)
+    from granular.state import State
+
+    rng = np.random.default_rng(5)
+    n, L = 400, 12.8
+    pts = []
+    while len(pts) < n:
+        x = rng.uniform(0, L, 3)
+        if all(np.linalg.norm((x - y + L / 2) % L - L / 2) >= 1.0 for y in pts):
+            pts.append(x)
+    st = State(L * np.eye(3), np.array(pts) / L, None, np.zeros(n, dtype=int), [shapes.create("sphere", diameter=1.0)])
+    pot = registry.create("potentials", {"kind": "harmonic"})
+    data = AnalysisInput(st, pot, 1e-3, np.zeros((3, 3)))
+    lit = TranslationalOrder().compute(data)
+    pap = TranslationalOrder(reading="paper").compute(data)
+    assert lit["T"] == lit["T_literal"] and pap["T"] == pap["T_paper"] == lit["T_paper"]
+    assert lit["T_literal"] > 1 / 3
+    assert pap["T"] < 0.1 and pap["T"] < lit["T"] - 0.25
+    assert pap["integration_lower"] == pytest.approx(1.0) and pap["integration_upper"] == pytest.approx(4.0)
+    assert pap["bin_width"] == pytest.approx(4.0 / 60) and lit["bin_width"] == pytest.approx(2.0 / 60)
+    # the paper reading is Eq. (5) on [2, 8] inradii with bins over [0, 8 inradii]
+    rdf = radial_distribution(st.fractional, st.cell, 4.0, 60)
+    assert pap["T"] == pytest.approx(translational_order(rdf["r"], rdf["g"], 1.0, 4.0), rel=1e-12)
+    floor = translational_order(rdf["r"], ideal_gas_abs_deviation(rdf["r_edges"], n, st.volume), 1.0, 4.0)
+    assert pap["T_noise_floor"] == pytest.approx(floor, rel=1e-12)

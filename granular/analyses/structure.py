@@ -256,22 +256,37 @@ class RadialDistribution(Analysis):
 
 
 class TranslationalParams(Parameters):
-    r_min: float | None = Field(None, gt=0, description="R_min (length); default the smallest inradius "
-                                                          "(2 R_min = least centroid distance).")
+    reading: Literal["literal", "paper"] = Field(
+        "literal", description="Which R_min the window is in: 'literal' = the inradius (the paper's "
+        "footnote, 2 R_min the least centroid distance; T ≥ 1/3 for any packing), 'paper' = the least "
+        "centroid distance itself (2 × inradius, the reading under which the paper's RDF peaks at "
+        "1 ≲ r/R_min ≲ 2 are the first shell; window [2, 8] inradii).  T and T_noise_floor follow "
+        "this choice; T_literal and T_paper are always reported, each with its bin width and floor.")
+    r_min: float | None = Field(None, gt=0, description="R_min (length) of the literal reading; default the "
+                                                          "smallest inradius (2 R_min = least centroid "
+                                                          "distance); the paper reading uses twice it.")
     lower: float = Field(1.0, ge=0, description="Lower integration limit in units of R_min.")
     upper: float = Field(4.0, gt=0, description="Upper integration limit in units of R_min.")
-    bins: int = Field(60, ge=2, le=100000, description="RDF bins on [0, upper·R_min] (default: width "
-                                                       "R_min/15; finer bins raise the noise floor).")
+    bins: int = Field(60, ge=2, le=100000, description="RDF bins on [0, upper·R_min] of each reading "
+                                                       "(default: width R_min/15 in that reading's R_min; "
+                                                       "finer bins raise the noise floor).")
 
 
 class TranslationalOrder(Analysis):
     """Translational order ``T = 1/(r_max − r_min) ∫ |g(r) − 1| dr`` (paper, Eq. (5)).
 
-    ``r_min = R_min``, ``r_max = 4 R_min`` by default, ``2 R_min`` the least
-    centroid distance of non-overlapping grains (= 2 × inradius for convex
-    grains; see the module docstring).  The integral is the trapezoid rule on
-    the RDF bin centres.  Returns ``T``, the limits, ``R_min``, the RDF used
-    (``r``, ``g``) and ``T_noise_floor``.
+    ``r_min = R_min``, ``r_max = 4 R_min`` by default.  Two readings of ``R_min``
+    (``reading``): ``literal`` — ``2 R_min`` the least centroid distance of
+    non-overlapping grains, so ``R_min`` = the inradius for convex grains (see the
+    module docstring; the empty shell [R_min, 2 R_min] alone gives T ≥ 1/3); ``paper``
+    — ``R_min`` the least centroid distance itself, 2 × inradius (the paper puts the
+    fixed-cell RDF's extra peaks at ``1 ≲ r/R_min ≲ 2``, the first coordination shell
+    only under this reading; docs/results.md), i.e. the window [2, 8] inradii.  Both are
+    computed every time (``T_literal``, ``T_paper``, each with its ``_noise_floor``
+    and ``bin_width_…``, a length: ``bins`` equal bins on ``[0, upper·R_min]`` of that
+    reading); ``T``, ``T_noise_floor``, ``bin_width``, the limits, ``r_min`` and the RDF
+    used (``r``, ``g``) are those of the chosen reading; ``inradius`` the literal
+    ``R_min``.  The integral is the trapezoid rule on the RDF bin centres.
 
     ``T`` of a finite sample has a positive floor from counting noise: ``|g − 1|``
     of an ideal gas is ``≈ sqrt(2/π) / sqrt(n_k)`` per bin with ``n_k`` the
@@ -289,14 +304,22 @@ class TranslationalOrder(Analysis):
         p = self.params
         if not p.upper > p.lower:
             raise ValueError(f"upper ({p.upper}) must exceed lower ({p.lower})")
-        rm = float(p.r_min) if p.r_min is not None else r_min_of(st)
-        lo, hi = p.lower * rm, p.upper * rm
-        rdf = radial_distribution(st.fractional, st.cell, hi, p.bins)
-        T = translational_order(rdf["r"], rdf["g"], lo, hi)
-        noise = translational_order(rdf["r"], ideal_gas_abs_deviation(rdf["r_edges"], st.n_grains, st.volume),
-                                    lo, hi)
-        return {"applicable": True, "T": T, "T_noise_floor": noise, "r_min": rm, "integration_lower": lo, "integration_upper": hi,
-                "r": rdf["r"], "g": rdf["g"]}
+        inr = float(p.r_min) if p.r_min is not None else r_min_of(st)
+        out = {"applicable": True}
+        for reading, rm in (("literal", inr), ("paper", 2.0 * inr)):
+            lo, hi = p.lower * rm, p.upper * rm
+            rdf = radial_distribution(st.fractional, st.cell, hi, p.bins)
+            T = translational_order(rdf["r"], rdf["g"], lo, hi)
+            noise = translational_order(
+                rdf["r"], ideal_gas_abs_deviation(rdf["r_edges"], st.n_grains, st.volume), lo, hi)
+            width = hi / p.bins
+            out.update({f"T_{reading}": T, f"T_{reading}_noise_floor": noise,
+                        f"bin_width_{reading}": width})
+            if reading == p.reading:
+                out.update({"T": T, "T_noise_floor": noise, "r_min": rm, "integration_lower": lo,
+                            "integration_upper": hi, "bin_width": width, "r": rdf["r"], "g": rdf["g"]})
+        out["inradius"] = inr
+        return out
 
 
 class NematicParams(Parameters):
