@@ -16,7 +16,7 @@ import typing
 from dataclasses import dataclass
 from typing import Annotated, Any, ClassVar
 
-from pydantic import BaseModel, BeforeValidator, ConfigDict, ValidationError
+from pydantic import BaseModel, BeforeValidator, ConfigDict, ValidationError, field_validator
 from pydantic.json_schema import WithJsonSchema
 
 from . import registry
@@ -177,6 +177,13 @@ class Parameters(BaseModel):
     """Base of every plugin parameter model: strict about unknown fields."""
 
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
+
+    @field_validator("*", mode="before")
+    @classmethod
+    def _no_coercion(cls, value, info):  # "s": "0.5", "precondition": 1 are errors (granular._strict)
+        from ._strict import refuse_coercion
+
+        return refuse_coercion(cls, value, info)
 
 
 class Plugin:

@@ -9,7 +9,18 @@ import numpy as np
 
 def analyze_file(path: str | Path, names: list[str] | None = None) -> dict:
     """Run the analyses the stored spec lists (or ``names``) on the file's state and
-    write them under ``/analysis`` (atomically, through :func:`granular.io.atomic.atomic_path`)."""
+    write them under ``/analysis`` (atomically, through :func:`granular.io.atomic.atomic_path`).
+
+    The file's lock is held from reading to writing (:func:`granular.io.atomic.locked`):
+    while a run writes the file, ``analyze`` is refused (``FileInUseError``) instead of
+    replacing the run's newer checkpoint or result with its own copy of an older one."""
+    from .io.atomic import locked
+
+    with locked(path, "run file"):
+        return _analyze_file(path, names)
+
+
+def _analyze_file(path: str | Path, names: list[str] | None = None) -> dict:
     import h5py
 
     from . import registry

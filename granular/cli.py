@@ -1,7 +1,8 @@
 """Command line: ``granular validate | run | plugins | schema``.
 
 Exit codes: 0 success; 1 the run finished without converging; 2 bad input
-(spec, file, arguments) - reported in one line per problem, no traceback.
+(spec, file, arguments) or refused (an output that is an input, a file in use, a failed
+analysis) - reported in one line per problem, no traceback; 130 interrupted (Ctrl-C).
 """
 from __future__ import annotations
 
@@ -9,6 +10,9 @@ import argparse
 import json
 import math
 import sys
+
+
+EXIT_CONVERGED, EXIT_NOT_CONVERGED, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
 
 
 class _Parser(argparse.ArgumentParser):
@@ -51,6 +55,7 @@ def cmd_validate(args) -> int:
 
 
 def cmd_run(args) -> int:
+    from .io.atomic import refuse_same
     from .io.hdf5 import check_writable, read_run
     from .simulation import Simulation
     from .spec import RunSpec
@@ -62,16 +67,23 @@ def cmd_run(args) -> int:
         stored = json.loads(stored) if isinstance(stored, str) else stored
         spec = RunSpec.from_stored(stored, source=f"{out} (stored spec)")
         if args.spec is not None:
+            from .spec import same_spec
+
+            refuse_same(out, ("the spec", args.spec), option="--resume")
             given = RunSpec.from_file(args.spec)
-            if given.model_dump() != spec.model_dump():
-                raise ValueError(f"{args.spec}: differs from the spec stored in {out}; "
+            diff = same_spec(stored, given, source=f"{out} (stored spec)")
+            if diff is not None:
+                raise ValueError(f"{args.spec}: differs from the spec stored in {out} (at {diff}); "
                                  "resume with the file alone")
     else:
         if args.spec is None:
             raise ValueError("run: give a SPEC file (or --resume RUN.h5)")
-        spec = RunSpec.from_file(args.spec)
         out = args.out
         if out is not None:
+            refuse_same(out, ("the spec", args.spec))
+        spec = RunSpec.from_file(args.spec)
+        if out is not None:
+            refuse_same(out, *_spec_inputs(spec))
             check_writable(out)
     from ._numba import quiet_thread_wait, thread_count, threads
 
@@ -91,7 +103,25 @@ def cmd_run(args) -> int:
               f"τ_max/p={s['max_shear_ratio']:.2e} iterations={s['iterations']} "
               f"evaluations={s['evaluations']} wall={s['wall_time_s']:.1f}s"
               + (f" → {out}" if out else ""))
+    failed = getattr(result, "analysis_errors", None) or {}
+    for kind, msg in failed.items():
+        print(f"granular: error: analysis {kind} failed: {msg}"
+              + (f"; the run itself is stored in {out} (rerun the analysis with `granular analyze "
+                 f"{out} NAME`)" if out else ""), file=sys.stderr)
+    if failed:
+        return EXIT_BAD_INPUT
     return 0 if s["converged"] else 1
+
+
+def _spec_inputs(spec) -> list[tuple[str, str]]:
+    """The files a spec reads (a file start, mesh shapes), as ``(what, path)`` pairs."""
+    out = []
+    if getattr(spec.initial, "kind", None) == "file":
+        out.append(("the spec's initial file", spec.initial.path))
+    for k, g in enumerate(spec.grains):
+        if isinstance(g.shape.get("path"), str):
+            out.append((f"the mesh of grains.{k}", g.shape["path"]))
+    return out
 
 
 def cmd_analyze(args) -> int:
@@ -187,11 +217,48 @@ def main(argv=None) -> int:
     try:
         return args.func(args)
     except (SpecError, RunFileError, RegistryError, ValueError, OSError) as exc:
-        print(f"granular: error: {exc}", file=sys.stderr)
-        return 2
+        print(f"granular: error: {_one_line(exc)}", file=sys.stderr)
+        return EXIT_BAD_INPUT
     except KeyboardInterrupt:
         print("granular: interrupted", file=sys.stderr)
-        return 130
+        return EXIT_INTERRUPTED
+    except SystemError as exc:
+        # Ctrl-C while a compiled kernel runs: the KeyboardInterrupt is set while the
+        # kernel's C wrapper returns a result, and CPython reports it as a SystemError
+        # whose cause is the KeyboardInterrupt
+        if _interrupted(exc):
+            print("granular: interrupted", file=sys.stderr)
+            return EXIT_INTERRUPTED
+        raise
+    except MemoryError:
+        print("granular: error: out of memory (is a size in the spec or the arguments absurd?)",
+              file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except RecursionError:
+        print("granular: error: input nested too deeply", file=sys.stderr)
+        return EXIT_BAD_INPUT
+
+
+def _interrupted(exc: BaseException) -> bool:
+    """Whether ``exc`` is, or was caused by, a KeyboardInterrupt (through its chain)."""
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        if isinstance(exc, KeyboardInterrupt):
+            return True
+        seen.add(id(exc))
+        exc = exc.__cause__ or exc.__context__
+    return False
+
+
+def _one_line(exc: BaseException) -> str:
+    """The message of an error for the terminal: a SpecError's own lines (one per problem)
+    are kept; any other message is folded into one line."""
+    from .spec import SpecError
+
+    text = str(exc)
+    if isinstance(exc, SpecError):
+        return text
+    return " ".join(text.split())
 
 
 if __name__ == "__main__":

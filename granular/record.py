@@ -166,7 +166,7 @@ class RunFile:
 
     def __init__(self, path, spec, provenance: dict):
         self.path = path
-        self.spec_json = spec.model_dump_json()
+        self.spec_json = spec.stored_json()  # self-contained: a mesh's vertices, not only its path
         self.provenance = provenance
         self.last_write = time.perf_counter()
 
@@ -180,18 +180,55 @@ class RunFile:
         self.last_write = time.perf_counter()
 
 
-def read_record(data: dict) -> RunRecord:
-    """The :class:`RunRecord` stored in a run file (``data`` from :func:`hdf5.read_run`)."""
+def check_same_spec(path, data: dict, spec) -> None:
+    """Refuse to resume (or read back as this run) the file ``path`` if it holds a run of
+    another spec than ``spec``; ``data`` is the file's contents (:func:`hdf5.read_run`).
+
+    Raises
+    ------
+    granular.io.hdf5.RunFileError
+        The stored spec differs (the message names the file and the first differing field).
+    """
+    from .spec import same_spec
+
+    diff = same_spec(data.get("spec"), spec, source=f"{path} (stored spec)")
+    if diff is not None:
+        raise hdf5.RunFileError(f"{path}: holds a run of a different spec ({diff}); resume it with "
+                                "the spec it was started with, or write to another file")
+
+
+def read_record(data: dict, source: str = "run file") -> RunRecord:
+    """The :class:`RunRecord` stored in a run file (``data`` from :func:`hdf5.read_run`);
+    a stage whose figures are missing or wrong is a :class:`~granular.io.hdf5.RunFileError`
+    naming ``source`` and the stage."""
     rec = RunRecord()
     for k in range(len(data.get("stages", {}))):
         st = dict(data["stages"][str(k)])
         arrays = {key: st.pop(key) for key in ("cell_matrix", "fractional", "orientations")
                   if isinstance(st.get(key), np.ndarray)}
-        rec.stages.append(StageResult.from_flat(st))
+        try:
+            rec.stages.append(StageResult.from_flat(st))
+        except (ValueError, TypeError, KeyError) as exc:
+            raise hdf5.RunFileError(f"{source}: damaged run file: /stages/{k} {_first_problem(exc)}") from None
         rec.stage_states.append(arrays or None)
     for c in HISTORY_COLUMNS:
         rec.history[c] = list(np.asarray(data.get("history", {}).get(c, [])))
     return rec
+
+
+def _first_problem(exc: Exception) -> str:
+    """One line saying what is wrong (a pydantic error's first field, or the message)."""
+    errors = getattr(exc, "errors", None)
+    if callable(errors):
+        try:
+            e = errors()[0]
+            loc = ".".join(str(p) for p in e["loc"])
+            return f"{loc}: {e['msg']}" if loc else e["msg"]
+        except Exception:  # noqa: BLE001 - fall back to the message
+            pass
+    if isinstance(exc, KeyError):
+        return f"lacks {exc.args[0]!r}"
+    return " ".join(str(exc).split())
 
 
 def read_summary(data: dict, protocol_summary: type[ProtocolSummary] = ProtocolSummary) -> RunSummary:
@@ -222,8 +259,12 @@ def read_result(path, sim=None, data: dict | None = None) -> RunResult:
     else:
         spec, shapes, summary_model = sim.spec, sim.shapes, type(sim.protocol).Summary
     state = hdf5.read_state(path, shapes=shapes)
-    rec = read_record(data)
-    summary = read_summary(hdf5.read_attributes(path), summary_model)
+    rec = read_record(data, source=str(path))
+    try:
+        summary = read_summary(hdf5.read_attributes(path), summary_model)
+    except (ValueError, TypeError, KeyError) as exc:
+        raise hdf5.RunFileError(f"{path}: damaged run file: the summary (root attributes) "
+                                f"{_first_problem(exc)}") from None
     result = RunResult(state.wrapped(), rec.history_arrays(), summary, rec.stages, spec)
     result.analysis = data.get("analysis", {}) or {}
     return result

@@ -24,6 +24,7 @@ from pydantic import (BaseModel, ConfigDict, Field, PrivateAttr, ValidationError
                       model_validator)
 
 from . import registry
+from ._strict import refuse_coercion
 from ._plugin import SCHEMA_ROLE_KEY, PluginField, nested_entries, plugin_fields, validate_entry
 
 __all__ = ["RunSpec", "SpecError", "PluginField", "read_json", "format_errors", "run_spec_schema",
@@ -31,8 +32,23 @@ __all__ = ["RunSpec", "SpecError", "PluginField", "read_json", "format_errors", 
            "BroadPhaseEntry", "AnalysisEntry"]
 
 
-class Strict(BaseModel):
+class _Plain(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False, validate_default=True)
+
+
+class Strict(_Plain):
+    @field_validator("*", mode="before")
+    @classmethod
+    def _no_coercion(cls, value, info):  # "pressure": true, "count": "8" are errors (granular._strict)
+        return refuse_coercion(cls, value, info)
+
+
+#: Most grains a run may have (a larger count is refused when the spec is read, before
+#: any memory is allocated): a million spheres take hours, a million polyhedra days.
+MAX_GRAINS = 1_000_000
+#: Relative tolerance of the symmetry and trace checks of the deviatoric stress, on the
+#: scale max(p, max |τ_ij|) (the checks are relative: at p = 1e-12 a trace of 0.9 p fails).
+DEVIATORIC_RTOL = 1e-12
 
 
 # One entry type per role of registry.ROLES (the JSON Schema names them by Role.entry_type).
@@ -79,7 +95,7 @@ class GrainSpec(Strict):
     """One species: a shape and how many grains of it."""
 
     shape: ShapeEntry
-    count: int = Field(gt=0, description="Number of grains of this species.")
+    count: int = Field(gt=0, le=MAX_GRAINS, description="Number of grains of this species.")
 
 
 class StressSpec(Strict):
@@ -94,25 +110,36 @@ class StressSpec(Strict):
 
     @field_validator("deviatoric")
     @classmethod
-    def _dev(cls, v):
+    def _dev(cls, v, info):
         if len(v) != 3 or any(len(r) != 3 for r in v):
             raise ValueError("must be a 3×3 matrix")
-        if any(abs(v[a][b] - v[b][a]) > 1e-12 * (1 + abs(v[a][b])) for a in range(3) for b in range(3)):
-            raise ValueError("must be symmetric")
+        # relative to the stress scale of the spec, never absolute: at p = 1e-12 a trace of
+        # 0.9 p is not "traceless" (the pressure is validated first; absent if it was wrong)
+        p = info.data.get("pressure")
+        scale = max(p or 0.0, max(abs(x) for r in v for x in r))
+        tol = DEVIATORIC_RTOL * scale
+        if any(abs(v[a][b] - v[b][a]) > tol for a in range(3) for b in range(3)):
+            raise ValueError(f"must be symmetric (to {DEVIATORIC_RTOL:g} of max(p, |τ|) = {scale:.6g})")
         tr = v[0][0] + v[1][1] + v[2][2]
-        if abs(tr) > 1e-12 * (1 + sum(abs(x) for r in v for x in r)):
-            raise ValueError(f"must be traceless (trace is {tr}); put the mean stress in 'pressure'")
+        if abs(tr) > tol:
+            rel = f", {abs(tr) / p:.3g} × the pressure" if p else ""
+            raise ValueError(f"must be traceless (trace is {tr:.6g}{rel}); put the mean stress in 'pressure'")
         return v
 
 
-class RandomStart(Strict):
+class RandomStart(_Plain):   # not Strict: "kind" is a discriminator (no before-validators)
     """Random centroids and uniformly random orientations in a cubic cell at density φ0."""
 
     kind: Literal["random"] = "random"
     density: float = Field(0.001, gt=0, lt=1, description="Initial packing fraction φ0.")
 
+    @field_validator("density", mode="before")
+    @classmethod
+    def _no_coercion(cls, value, info):
+        return refuse_coercion(cls, value, info)
 
-class FileStart(Strict):
+
+class FileStart(_Plain):   # not Strict: "kind" is a discriminator
     """Start from a packing made elsewhere: a granular run file (its final or checkpointed
     state), a GSD frame (HOOMD-blue) or an extended-XYZ file (ASE, OVITO)."""
 
@@ -121,6 +148,11 @@ class FileStart(Strict):
     format: Literal["hdf5", "gsd", "xyz"] = Field("hdf5", description="File format: a granular run "
                                                   "file, a GSD frame or an extended-XYZ file.")
     frame: int = Field(-1, description="GSD frame index (format 'gsd' only; -1 = the last).")
+
+    @field_validator("frame", mode="before")
+    @classmethod
+    def _no_coercion(cls, value, info):
+        return refuse_coercion(cls, value, info)
 
 
 InitialSpec = Annotated[Union[RandomStart, FileStart], Field(discriminator="kind")]
@@ -177,6 +209,8 @@ class RunSpec(Strict):
 
     @model_validator(mode="after")
     def _compatible(self):
+        if self.n_grains > MAX_GRAINS:
+            raise ValueError(f"grains: {self.n_grains} grains in all; granular runs at most {MAX_GRAINS}")
         shapes = self.shapes
         if self.potential is None:
             kind = "harmonic" if all(not s.has_orientation for s in shapes) else "overlap-volume"
@@ -237,8 +271,11 @@ class RunSpec(Strict):
 
     @classmethod
     def from_file(cls, path: str | Path) -> "RunSpec":
-        """Read and validate a JSON spec; errors name the file."""
-        return cls.from_data(read_json(path), source=str(path))
+        """Read and validate a JSON spec; errors name the file.  Relative file paths in it
+        (a mesh shape's ``path``, a file start's ``path``) are taken relative to the spec
+        file's folder (:func:`resolve_paths`)."""
+        path = Path(path)
+        return cls.from_data(resolve_paths(read_json(path), path.parent), source=str(path))
 
     @classmethod
     def from_data(cls, data: Any, source: str = "spec") -> "RunSpec":
@@ -261,22 +298,166 @@ class RunSpec(Strict):
     def to_json(self) -> str:
         return self.model_dump_json(indent=2)
 
+    def stored_data(self) -> dict:
+        """The spec as a run file stores it: self-contained.
+
+        Each grain's shape entry is the entry of the shape as built (``shape.to_spec()``),
+        so what a shape read from an outside file needs (a mesh's vertices) is in the
+        run file, and exporting, analysing, rendering or resuming the run never reads
+        that file again.  Compare specs in this form (a resume, a sweep's files): a mesh
+        edited since the run is then a different spec.
+        """
+        data = self.model_dump(mode="json")
+        for k, shape in enumerate(self.shapes):
+            built = shape.to_spec()
+            if built != data["grains"][k]["shape"] and built.get("kind") == data["grains"][k]["shape"]["kind"]:
+                data["grains"][k]["shape"] = built
+        return data
+
+    def stored_json(self) -> str:
+        """:meth:`stored_data` as JSON text (what :class:`granular.record.RunFile` writes)."""
+        return json.dumps(self.stored_data())
+
+
+def _first_difference(a: Any, b: Any, where: str = "") -> str | None:
+    if isinstance(a, dict) and isinstance(b, dict):
+        for k in list(a) + [k for k in b if k not in a]:
+            d = _first_difference(a.get(k, "<missing>"), b.get(k, "<missing>"), f"{where}.{k}" if where else k)
+            if d is not None:
+                return d
+        return None
+    if isinstance(a, list) and isinstance(b, list) and len(a) == len(b):
+        for i, (x, y) in enumerate(zip(a, b)):
+            d = _first_difference(x, y, f"{where}.{i}" if where else str(i))
+            if d is not None:
+                return d
+        return None
+    return None if a == b else (where or "(top level)")
+
+
+def same_spec(stored: Any, spec: "RunSpec", source: str = "stored spec") -> str | None:
+    """``None`` if the spec stored in a run file (JSON text or data) is a run of ``spec``,
+    else the dotted path of the first field that differs.
+
+    Both are compared self-contained (:meth:`RunSpec.stored_data`: a mesh edited since the
+    run differs) and normalized (a file written before a plugin gained a defaulted
+    parameter, or without a mesh's vertices, is still a run of the same spec)."""
+    if isinstance(stored, (bytes, str)):
+        try:
+            stored = json.loads(stored)
+        except (TypeError, ValueError):
+            return "(the stored spec is not JSON)"
+    mine = spec.stored_data()
+    if stored == mine or stored == spec.model_dump(mode="json"):
+        return None
+    try:
+        theirs = RunSpec.from_stored(stored, source=source).stored_data()
+    except SpecError as exc:
+        return f"the stored spec is not valid: {str(exc).splitlines()[0]}"
+    except ValueError as exc:  # a mesh file of an older run that cannot be read
+        return f"the stored spec cannot be built: {' '.join(str(exc).split())}"
+    return _first_difference(theirs, mine)
+
 
 class SpecError(ValueError):
     """A run spec is invalid; the message names the file and field."""
 
 
+#: Deepest nesting of objects and lists accepted in a JSON spec (a run spec nests 5 deep).
+MAX_JSON_DEPTH = 64
+
+
+def _no_duplicates(pairs):
+    out = {}
+    for k, v in pairs:
+        if k in out:
+            raise _DuplicateKey(k)
+        out[k] = v
+    return out
+
+
+class _DuplicateKey(ValueError):
+    pass
+
+
+def _depth(text: str) -> int:
+    """Deepest nesting of ``[``/``{`` in JSON text (strings skipped), without recursion."""
+    depth = best = 0
+    in_str = esc = False
+    for ch in text:
+        if in_str:
+            if esc:
+                esc = False
+            elif ch == "\\":
+                esc = True
+            elif ch == '"':
+                in_str = False
+        elif ch == '"':
+            in_str = True
+        elif ch in "[{":
+            depth += 1
+            best = max(best, depth)
+        elif ch in "]}":
+            depth -= 1
+    return best
+
+
+def parse_json(text: str, source: str):
+    """JSON data of ``text`` with the checks a spec needs: a key given twice in one object,
+    nesting deeper than :data:`MAX_JSON_DEPTH` and invalid JSON are :class:`SpecError`
+    naming ``source`` (never a silent last-value-wins, never a ``RecursionError``)."""
+    if _depth(text) > MAX_JSON_DEPTH:
+        raise SpecError(f"{source}: nested more than {MAX_JSON_DEPTH} levels deep; not a run spec")
+    try:
+        return json.loads(text, object_pairs_hook=_no_duplicates)
+    except _DuplicateKey as exc:
+        raise SpecError(f"{source}: the key {exc.args[0]!r} is given twice in one object "
+                        "(JSON readers disagree on which value wins; keep one)") from None
+    except json.JSONDecodeError as exc:
+        raise SpecError(f"{source}: not valid JSON: {exc}") from None
+    except RecursionError:
+        raise SpecError(f"{source}: nested too deeply; not a run spec") from None
+
+
 def read_json(path: str | Path):
-    """The JSON data of a spec file; a :class:`SpecError` naming the file if it cannot be read."""
+    """The JSON data of a spec file; a :class:`SpecError` naming the file if it cannot be read
+    (missing, a folder, FIFO or device, larger than :data:`granular.io.inputs.MAX_SPEC_BYTES`,
+    binary, invalid JSON, a duplicate key, absurdly deep nesting)."""
+    from .io.inputs import MAX_SPEC_BYTES, InputFileError, read_input_text
+
     path = Path(path)
     try:
-        text = path.read_text()
-    except OSError as exc:
-        raise SpecError(f"{path}: cannot read: {exc.strerror}") from None
-    try:
-        return json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise SpecError(f"{path}: not valid JSON: {exc}") from None
+        text = read_input_text(path, limit=MAX_SPEC_BYTES)
+    except InputFileError as exc:
+        raise SpecError(str(exc)) from None
+    return parse_json(text, str(path))
+
+
+def resolve_paths(data: Any, root: str | Path) -> Any:
+    """A copy of spec ``data`` in which every relative file path a grain's shape
+    (``grains[].shape.path``, a mesh) or a file start (``initial.path``) names is joined
+    to ``root`` (the folder of the spec file), so a spec means the same files from every
+    working directory."""
+    import copy
+
+    if not isinstance(data, dict):
+        return data
+    data = copy.deepcopy(data)
+    root = Path(root)
+
+    def fix(entry):
+        if isinstance(entry, dict) and isinstance(entry.get("path"), str) and entry["path"]:
+            p = Path(entry["path"])
+            if not p.is_absolute():
+                entry["path"] = str(root / p)
+
+    grains = data.get("grains")
+    for g in grains if isinstance(grains, list) else []:
+        if isinstance(g, dict):
+            fix(g.get("shape"))
+    if isinstance(data.get("initial"), dict) and data["initial"].get("kind") == "file":
+        fix(data["initial"])
+    return data
 
 
 def format_errors(exc: ValidationError, source: str) -> str:

@@ -88,7 +88,8 @@ def _kill_and_resume(tmp_path, spec_data, n_checkpoints=2):
     assert data["format"] == "granular-run" and data["complete"] is False
     assert "checkpoint" in data and "x" in data["checkpoint"]
     leftovers = [p.name for p in killed.parent.iterdir() if p.name != "r.h5"]
-    assert all(name.startswith(".r.h5.tmp-") for name in leftovers), leftovers
+    # a killed writer may leave its temporary and its (released) lock file, nothing else
+    assert all(name.startswith(".r.h5.tmp-") or name == ".r.h5.lock" for name in leftovers), leftovers
     resumed = run_cli("run", "--resume", killed, "--json", "--quiet", timeout=900)
     assert resumed.returncode == 0, resumed.stderr
     assert resumed.stderr == ""

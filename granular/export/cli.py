@@ -36,8 +36,34 @@ def cmd_export(args) -> int:
     return 0
 
 
+#: Largest picture ``granular render`` draws: figure size in inches, dots per inch, and
+#: pixels in all (100 megapixels: a 10000 × 10000 PNG).
+MAX_RENDER_SIZE_IN, MAX_RENDER_DPI, MAX_RENDER_PIXELS = 200.0, 2400, 100_000_000
+
+
+def check_picture(size: float, dpi: int) -> None:
+    """Refuse a picture size that is not positive and finite, or absurdly large."""
+    import math
+
+    if not (isinstance(size, (int, float)) and math.isfinite(size) and size > 0):
+        raise ValueError(f"--size: must be a positive number of inches, got {size}")
+    if size > MAX_RENDER_SIZE_IN:
+        raise ValueError(f"--size: {size} inches is more than the {MAX_RENDER_SIZE_IN:g} granular draws")
+    if not dpi > 0:
+        raise ValueError(f"--dpi: must be a positive integer, got {dpi}")
+    if dpi > MAX_RENDER_DPI:
+        raise ValueError(f"--dpi: {dpi} is more than the {MAX_RENDER_DPI} granular draws")
+    if (size * dpi) ** 2 > MAX_RENDER_PIXELS:
+        raise ValueError(f"--size {size:g} × --dpi {dpi} makes a picture of {int(size * dpi)}² pixels, "
+                         f"more than the {MAX_RENDER_PIXELS:.0e} granular draws; lower one")
+
+
 def cmd_render(args) -> int:
+    from ..io.atomic import refuse_same
     from .render import render_run
+
+    check_picture(args.size, args.dpi)
+    refuse_same(args.out, ("the run file", args.run))
 
     res = render_run(args.run, args.out, color=args.color, size=args.size, dpi=args.dpi)
     print(f"{args.run} → {res['out']}: {res['n_grains']} grains, {res['n_faces']} faces, "
@@ -49,6 +75,8 @@ def cmd_plot(args) -> int:
     from .plot import plot_all, plot_file
 
     if args.figure == "all":
+        if args.out is not None and Path(args.out).exists() and not Path(args.out).is_dir():
+            raise ValueError(f"--out {args.out}: with 'all', --out is a folder, and this is a file")
         made = plot_all(args.run, args.out)
         for res in made:
             print(f"{args.run} → {res['out']}: {res['kind']}" if res["out"]
@@ -58,6 +86,10 @@ def cmd_plot(args) -> int:
         print(f"granular plot: --out FIG.png is required for the figure {args.figure!r} "
               "(only 'all' writes beside the run file)", file=sys.stderr)
         return 2
+    from ..io.atomic import refuse_same
+
+    refuse_same(args.out if Path(args.out).suffix else Path(args.out).with_suffix(".png"),
+                ("the run file", args.run))
     res = plot_file(args.run, args.out, kind=args.figure)
     print(f"{args.run} → {res['out']}: {res['kind']}")
     return 0

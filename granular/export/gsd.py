@@ -250,11 +250,14 @@ def _import_gsd():
 def export_gsd(run_path, out=None, *, frames: str = "final") -> dict:
     """Export the final state of a run file to GSD.  Returns ``out``, ``n_grains``,
     ``box``, ``rotation``, ``types``."""
+    from ..io.atomic import refuse_same
     from ..io.hdf5 import read_state
 
     _check_frames(frames)
     _import_gsd()
-    out = Path(out) if out is not None else Path(run_path).with_suffix(".gsd")
+    named = out is not None
+    out = Path(out) if named else Path(run_path).with_suffix(".gsd")
+    refuse_same(out, ("the run file", run_path), option="--out" if named else "the default output")
     states = stage_states(run_path) if frames == "stages" else [read_state(run_path)]
     d = write_gsd_frames(states, out, summary=_summary_of(run_path))
     return {"out": str(out), "n_grains": states[-1].n_grains, "box": d["box"], "rotation": d["rotation"],

@@ -101,9 +101,13 @@ def export_xyz(run_path, out=None, *, frames: str = "final") -> dict:
 
     from .gsd import stage_states
 
+    from ..io.atomic import refuse_same
+
     _check_frames(frames)
+    named = out is not None
+    out = Path(out) if named else Path(run_path).with_suffix(".xyz")
+    refuse_same(out, ("the run file", run_path), option="--out" if named else "the default output")
     states = stage_states(run_path) if frames == "stages" else [read_state(run_path)]
-    out = Path(out) if out is not None else Path(run_path).with_suffix(".xyz")
     res = write_xyz_frames(states, out)
     return {**res, "n_grains": states[-1].n_grains}
 

@@ -29,8 +29,9 @@ import stat
 from pathlib import Path
 from typing import Iterator
 
-__all__ = ["UnsafeTargetError", "atomic_path", "atomic_write_bytes", "atomic_write_text",
-           "check_target", "probe_writable", "TEMP_MARK"]
+__all__ = ["UnsafeTargetError", "FileInUseError", "atomic_path", "atomic_write_bytes",
+           "atomic_write_text", "check_target", "probe_writable", "locked", "lock_path",
+           "same_file", "refuse_same", "TEMP_MARK", "LOCK_SUFFIX"]
 
 #: What every temporary name holds after the target's name (``.NAME.tmp-…``);
 #: a cleaner of stale temporaries matches ``.NAME.tmp-*``.
@@ -42,6 +43,11 @@ _CLOEXEC = getattr(os, "O_CLOEXEC", 0)
 
 class UnsafeTargetError(OSError):
     """The target of a write is a symbolic link or not a regular file; the message names it."""
+
+
+class FileInUseError(OSError):
+    """Another process holds the lock of a file granular would write; the message names
+    the file and the process."""
 
 
 def check_target(target: str | Path) -> Path:
@@ -209,3 +215,137 @@ def atomic_write_bytes(target: str | Path, data: bytes) -> Path:
 def atomic_write_text(target: str | Path, text: str, encoding: str = "utf-8") -> Path:
     """Write ``text`` to ``target`` atomically (see :func:`atomic_path`); returns the path."""
     return atomic_write_bytes(target, text.encode(encoding))
+
+
+# --------------------------------------------------------------------------- outputs vs inputs
+def same_file(a: str | Path, b: str | Path) -> bool:
+    """Whether two paths name the same file: the same inode if both exist, else the same
+    resolved path (so ``x.h5`` and ``./d/../x.h5`` and a hard link are the same)."""
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        return os.path.realpath(a) == os.path.realpath(b)
+
+
+def refuse_same(out: str | Path, *inputs: tuple[str, str | Path | None], option: str = "--out") -> None:
+    """Refuse, before any computing, an output that is one of the inputs.
+
+    Parameters
+    ----------
+    out : path
+        The file a command will write.
+    inputs : (str, path) pairs
+        What each input is ("the spec", "the run file") and its path (``None``: skipped).
+    option : str
+        How the output was named, for the message.
+
+    Raises
+    ------
+    UnsafeTargetError
+        ``out`` is the same file as an input; the message names both.
+    """
+    for what, path in inputs:
+        if path is not None and same_file(out, path):
+            raise UnsafeTargetError(errno.EEXIST, f"{option} is {what} itself ({path}); granular does "
+                                    "not write over its own input: give another output file", str(out))
+
+
+# --------------------------------------------------------------------------- locks
+#: The lock file of ``NAME`` is ``.NAME.lock`` in the same folder.
+LOCK_SUFFIX = ".lock"
+
+_HELD: dict[str, int] = {}   # lock files this process holds → nesting depth
+
+
+def lock_path(target: str | Path) -> Path:
+    """The lock file that guards ``target`` (``.NAME.lock`` beside it)."""
+    path = Path(target)
+    return path.with_name(f".{path.name}{LOCK_SUFFIX}")
+
+
+@contextlib.contextmanager
+def locked(target: str | Path, what: str = "file") -> Iterator[Path]:
+    """Hold the advisory lock of ``target`` for the block, or refuse at once.
+
+    A run holds the lock of its run file from start to finish (checkpoints and the
+    final write included), ``granular analyze`` while it rewrites the file, a sweep
+    point while it runs: a second writer of the same file is refused with
+    :class:`FileInUseError` naming the process that holds it, instead of one result
+    silently replacing the other.  Readers (export, render, plot) take no lock: every
+    write is atomic, so they see the previous or the next complete file.
+
+    The lock is ``fcntl.flock`` on ``.NAME.lock`` (created exclusively of links, removed
+    when released; the kernel drops it if the process dies, so a killed run leaves no
+    stale lock).  Re-entrant within one process (a sweep point locks, then runs).
+    Where ``fcntl`` is missing (Windows) there is no lock.
+
+    Raises
+    ------
+    FileInUseError
+        Another process holds the lock.
+    UnsafeTargetError
+        The lock file is a link or not a regular file.
+    """
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - no advisory locks on this platform
+        yield Path(target)
+        return
+    path = Path(target)
+    lock = lock_path(path)
+    key = os.path.join(os.path.realpath(lock.parent if str(lock.parent) else "."), lock.name)
+    if key in _HELD:
+        _HELD[key] += 1
+        try:
+            yield path
+        finally:
+            _HELD[key] -= 1
+        return
+    fd = -1
+    for _ in range(100):
+        try:
+            fd = os.open(lock, os.O_RDWR | os.O_CREAT | _NOFOLLOW | _CLOEXEC, 0o666)
+        except OSError as exc:
+            if exc.errno == errno.ELOOP:
+                raise UnsafeTargetError(errno.ELOOP, "is a symbolic link (a lock file granular "
+                                        "uses); remove it", str(lock)) from None
+            raise
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            os.close(fd)
+            raise UnsafeTargetError(errno.EINVAL, "is not a regular file (a lock file granular uses); "
+                                    "remove it", str(lock))
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as exc:
+            if exc.errno not in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):
+                os.close(fd)
+                raise
+            try:
+                holder = os.read(fd, 64).decode("ascii", "replace").strip()
+            except OSError:
+                holder = ""
+            os.close(fd)
+            who = f"process {holder}" if holder.isdigit() else "another process"
+            raise FileInUseError(errno.EBUSY, f"is in use: {who} is writing it (lock {lock.name}); "
+                                 f"wait for it to finish, or write to another file", str(path)) from None
+        try:
+            now = os.lstat(lock)
+        except FileNotFoundError:
+            now = None
+        if now is not None and (now.st_ino, now.st_dev) == (st.st_ino, st.st_dev):
+            break
+        os.close(fd)   # the holder removed the file we opened before we locked it: again
+        fd = -1
+    else:  # pragma: no cover
+        raise FileInUseError(errno.EBUSY, "could not take its lock", str(path))
+    try:
+        os.ftruncate(fd, 0)
+        os.write(fd, f"{os.getpid()}\n".encode())
+        _HELD[key] = 1
+        yield path
+    finally:
+        _HELD.pop(key, None)
+        with contextlib.suppress(OSError):
+            os.unlink(lock)
+        os.close(fd)

@@ -156,25 +156,122 @@ def _parse(v):
     return v
 
 
+#: Largest run file opened (h5py reads lazily; the cap only refuses absurd inputs).
+MAX_RUN_FILE_BYTES = 1 << 40
+
+
 def open_run(path: str | Path):
-    """Open a run file for reading, with clear errors for missing, truncated or foreign files."""
+    """Open a run file for reading, with clear errors for missing, non-regular (a folder,
+    FIFO or device), truncated, foreign or damaged files (:func:`check_run`)."""
     import h5py
 
+    from .inputs import InputFileError, check_input
+
     path = Path(path)
-    if not path.exists():
-        raise RunFileError(f"{path}: no such file")
+    try:
+        check_input(path, "", MAX_RUN_FILE_BYTES)
+    except InputFileError as exc:
+        raise RunFileError(str(exc).replace("cannot read: no such file", "no such file")) from None
     try:
         f = h5py.File(path, "r")
     except OSError as exc:
-        raise RunFileError(f"{path}: not a readable HDF5 file (truncated or foreign?): {exc}") from None
-    if f.attrs.get("format") != FORMAT:
+        why = " ".join(str(exc).split())
+        why = why.split("(", 1)[-1].rstrip(")") if "(" in why else why
+        raise RunFileError(f"{path}: not a readable HDF5 file (truncated or foreign?): {why}") from None
+    try:
+        if f.attrs.get("format") != FORMAT:
+            raise RunFileError(f"{path}: not a granular run file (no format='{FORMAT}' attribute)")
+        check_run(f, path)
+    except BaseException:
         f.close()
-        raise RunFileError(f"{path}: not a granular run file (no format='{FORMAT}' attribute)")
-    for req in ("state/cell", "state/fractional", "state/species"):
-        if req not in f:
-            f.close()
-            raise RunFileError(f"{path}: granular run file lacks /{req}")
+        raise
     return f
+
+
+def _damaged(path, part: str, why: str) -> RunFileError:
+    return RunFileError(f"{path}: damaged run file: {part} {why}")
+
+
+def check_run(f, path) -> None:
+    """Refuse a run file whose parts are missing or inconsistent, naming the part.
+
+    Checked: ``/state`` (``cell`` a finite, non-singular 3×3 matrix; ``fractional`` (N, 3)
+    finite; ``species`` (N,) integers naming a group of ``/species``; ``orientations``
+    (N, 4) finite and non-zero), ``/species/<k>`` for k = 0 … K-1 with their ``spec``,
+    the ``spec`` attribute, ``/stages/<k>`` numbered 0 … S-1, ``/history`` columns of one
+    length, and ``/checkpoint``'s counters.
+
+    Raises
+    ------
+    RunFileError
+        "PATH: damaged run file: PART ..." for the first problem found.
+    """
+    import h5py
+
+    for req in ("state/cell", "state/fractional", "state/species"):
+        if req not in f or not isinstance(f[req], h5py.Dataset):
+            raise RunFileError(f"{path}: granular run file lacks /{req}")
+    if "spec" not in f.attrs:
+        raise _damaged(path, "the root", "lacks the 'spec' attribute (the run's spec)")
+    cell = np.asarray(f["state/cell"][()])
+    if cell.shape != (3, 3) or not np.issubdtype(cell.dtype, np.floating):
+        raise _damaged(path, "/state/cell", f"is {cell.shape} {cell.dtype}, not a 3×3 float matrix")
+    if not np.all(np.isfinite(cell)):
+        raise _damaged(path, "/state/cell", "holds non-finite numbers")
+    norms = np.linalg.norm(cell, axis=0)
+    det = float(np.linalg.det(cell))
+    if not det > 1e-12 * float(np.prod(norms)):
+        raise _damaged(path, "/state/cell", f"is singular or left-handed (det h = {det:.3g})")
+    frac = f["state/fractional"]
+    if frac.ndim != 2 or frac.shape[1] != 3:
+        raise _damaged(path, "/state/fractional", f"has shape {frac.shape}, not (N, 3)")
+    n = frac.shape[0]
+    if n == 0:
+        raise _damaged(path, "/state/fractional", "holds no grains")
+    if not np.all(np.isfinite(frac[()])):
+        raise _damaged(path, "/state/fractional", "holds non-finite numbers")
+    species = f["state/species"]
+    if species.shape != (n,) or not np.issubdtype(species.dtype, np.integer):
+        raise _damaged(path, "/state/species", f"is {species.shape} {species.dtype}, not ({n},) integers")
+    sp = f.get("species")
+    if not isinstance(sp, h5py.Group) or len(sp) == 0:
+        raise _damaged(path, "/species", "is missing or empty")
+    names = set(sp)
+    k_species = len(names)
+    if names != {str(k) for k in range(k_species)}:
+        raise _damaged(path, "/species", f"has groups {sorted(names)}, not 0 … {k_species - 1}")
+    for k in range(k_species):
+        if "spec" not in sp[str(k)].attrs:
+            raise _damaged(path, f"/species/{k}", "lacks its 'spec' attribute")
+    s = species[()]
+    if s.min() < 0 or s.max() >= k_species:
+        raise _damaged(path, "/state/species", f"names species {int(s.min())} … {int(s.max())}, but the "
+                       f"file has {k_species} (0 … {k_species - 1})")
+    if "orientations" in f["state"]:
+        q = f["state/orientations"]
+        if q.shape != (n, 4):
+            raise _damaged(path, "/state/orientations", f"has shape {q.shape}, not ({n}, 4)")
+        qv = q[()]
+        if not np.all(np.isfinite(qv)) or np.any(np.linalg.norm(qv, axis=1) < 1e-6):
+            raise _damaged(path, "/state/orientations", "holds non-finite or zero quaternions")
+    st = f.get("stages")
+    if st is not None:
+        keys = set(st)
+        if keys != {str(k) for k in range(len(keys))}:
+            raise _damaged(path, "/stages", f"has groups {sorted(keys)[:6]}, not 0 … {len(keys) - 1}")
+    hist = f.get("history")
+    if hist is not None:
+        lengths = {k: hist[k].shape for k in hist if isinstance(hist[k], h5py.Dataset)}
+        if len({v for v in lengths.values()}) > 1 or any(len(v) != 1 for v in lengths.values()):
+            raise _damaged(path, "/history", "columns are not 1-D arrays of one length")
+    ck = f.get("checkpoint")
+    if ck is not None:
+        for key in ("stage", "iterations", "evaluations", "wall_time_s"):
+            if key not in ck.attrs:
+                raise _damaged(path, "/checkpoint", f"lacks {key!r}")
+        stage = ck.attrs["stage"]
+        if not isinstance(stage, (int, np.integer)) or stage < 0:
+            raise _damaged(path, "/checkpoint", f"names stage {stage!r}")
 
 
 def read_run(path: str | Path) -> dict:

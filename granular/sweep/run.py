@@ -74,22 +74,16 @@ def point_status(path: str | Path, spec=None) -> str:
     except (RunFileError, OSError):
         return "unreadable"
     if spec is not None:
-        try:
-            stored = json.loads(stored.decode() if isinstance(stored, bytes) else stored)
-        except (TypeError, ValueError):
-            return "unreadable"
-        if stored != spec.model_dump(mode="json"):
-            # Compare normalized forms: a file written before a plugin gained a defaulted
-            # parameter (a shear protocol's shear_cell now holds the cell's defaults) is
-            # still a run of this spec.
-            from ..spec import RunSpec, SpecError
+        from ..spec import same_spec
 
-            try:
-                same = RunSpec.from_stored(stored).model_dump(mode="json") == spec.model_dump(mode="json")
-            except SpecError:
-                same = False
-            if not same:
-                return "mismatch"
+        if isinstance(stored, bytes):
+            stored = stored.decode()
+        if stored is None:
+            return "unreadable"
+        # compared self-contained and normalized: a file written before a plugin gained a
+        # defaulted parameter is still a run of this spec; a mesh edited since is not
+        if same_spec(stored, spec) is not None:
+            return "mismatch"
     if complete:
         return "done" if converged else "not-converged"
     return "incomplete" if has_ck else "unreadable"
@@ -122,20 +116,40 @@ def run_point(spec_data: dict, path: str) -> dict:
     import granular
     from granular.spec import RunSpec
 
-    spec = RunSpec.from_data(spec_data, source=Path(path).name)
-    path = Path(path)
-    status = point_status(path, spec)
+    from granular.io.atomic import FileInUseError, locked
+    from granular.io.hdf5 import RunFileError
+    from granular.spec import SpecError
+
     t0, c0 = time.perf_counter(), time.thread_time()
-    info = {"pid": os.getpid(), "status_before": status}
-    if status == "done":
-        return dict(info, action="skip", converged=True, wall_s=0.0, cpu_s=0.0)
-    if status == "mismatch":
-        raise ValueError(f"{path}: holds a run of a different spec")
-    _clean_temporaries(path)
-    resume = status == "incomplete"
-    result = granular.run(spec, out=path, resume=resume)
+    info = {"pid": os.getpid()}
+    try:
+        spec = RunSpec.from_data(spec_data, source=Path(path).name)
+        path = Path(path)
+        # the point's file is locked before its temporaries are cleaned: a second sweep on
+        # the same folder is refused this point instead of deleting a running writer's files
+        with locked(path, "run file"):
+            status = point_status(path, spec)
+            info["status_before"] = status
+            if status == "done":
+                return dict(info, action="skip", converged=True, wall_s=0.0, cpu_s=0.0)
+            if status == "mismatch":
+                raise RunFileError(f"{path}: holds a run of a different spec")
+            _clean_temporaries(path)
+            resume = status == "incomplete"
+            result = granular.run(spec, out=path, resume=resume)
+    except (SpecError, RunFileError, FileInUseError, ValueError, ArithmeticError, NotImplementedError) as exc:
+        # deterministic: the same spec fails the same way again, so the point is reported
+        # failed (one line) rather than raised (Dask would retry it and log a traceback)
+        return dict(info, action="failed", converged=False, error=f"{type(exc).__name__}: "
+                    f"{' '.join(str(exc).split())}", wall_s=time.perf_counter() - t0,
+                    cpu_s=time.thread_time() - c0)
     with contextlib.suppress(OSError):
         _error_file(path).unlink()
+    failed = getattr(result, "analysis_errors", None) or {}
+    if failed:
+        return dict(info, action="failed", converged=bool(result.summary["converged"]),
+                    error="; ".join(f"analysis {k} failed: {m}" for k, m in failed.items()),
+                    wall_s=time.perf_counter() - t0, cpu_s=time.thread_time() - c0)
     return dict(info, action="resume" if resume else "run", converged=bool(result.summary["converged"]),
                 wall_s=time.perf_counter() - t0, cpu_s=time.thread_time() - c0)
 
@@ -413,6 +427,7 @@ def sweep(spec, out, client=None, *, scheduler: str | None = None, workers: int 
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise RunFileError(f"{out}: is not a folder")
+    _refuse_inputs_as_outputs(spec, sweep_spec, points, out)
     out.mkdir(parents=True, exist_ok=True)
     check_writable(out / "summary.csv")
     out = out.resolve()
@@ -433,6 +448,22 @@ def sweep(spec, out, client=None, *, scheduler: str | None = None, workers: int 
     table = _table(points, out)
     table.attrs.update(report)
     return table
+
+
+def _refuse_inputs_as_outputs(spec, sweep_spec, points, out: Path) -> None:
+    """Refuse a sweep whose outputs (a point's file, ``summary.csv``, ``summary.parquet``)
+    would replace its own sweep spec or base file, before anything runs."""
+    from ..io.atomic import refuse_same
+
+    inputs = []
+    if isinstance(spec, (str, Path)):
+        inputs.append(("the sweep spec", Path(spec)))
+        if isinstance(sweep_spec.base, str):
+            base = Path(sweep_spec.base)
+            inputs.append(("the sweep's base spec", base if base.is_absolute() else Path(spec).parent / base))
+    outputs = [out / "summary.csv", out / "summary.parquet", *(out / p.file for p in points)]
+    for o in outputs:
+        refuse_same(o, *inputs, option=f"the sweep's output {o.name}")
 
 
 def _execute(client, todo: list[Point], out: Path, retries: int, report: dict, progress: bool,
@@ -463,7 +494,13 @@ def _execute(client, todo: list[Point], out: Path, retries: int, report: dict, p
                 pending.discard(f)
                 keys.discard(f.key)
                 finished += 1
-                if f.status == "finished":
+                if f.status == "finished" and f.result()["action"] == "failed":
+                    msg = f.result()["error"]
+                    report["failed"][p.name] = msg
+                    display.failed += 1
+                    with contextlib.suppress(OSError):
+                        _write_atomic(_error_file(out / p.file), lambda tmp, m=msg: Path(tmp).write_text(m + "\n"))
+                elif f.status == "finished":
                     res = f.result()
                     if res["action"] == "skip":
                         report["skipped"].append(p.name)

@@ -86,6 +86,15 @@ class SweepSpec(Strict):
 
     @model_validator(mode="after")
     def _mode(self):
+        overlap = _overlapping(list(self.axes))
+        if overlap:
+            raise ValueError(f"axes: {overlap[0]!r} and {overlap[1]!r} overlap (one is inside the other, "
+                             "so one would silently override the other); vary one of them")
+        for k, p in enumerate(self.points):
+            overlap = _overlapping(list(p)) or _overlapping(list(p) + list(self.axes), across=(set(p), set(self.axes)))
+            if overlap:
+                raise ValueError(f"points.{k}: {overlap[0]!r} and {overlap[1]!r} overlap (one is inside "
+                                 "the other, so one would silently override the other)")
         if self.mode == "product" and self.points:
             raise ValueError("points: given, but mode is 'product' (set \"mode\": \"points\")")
         if self.mode == "points":
@@ -131,6 +140,18 @@ def _check_path(path: str) -> None:
         if not _SEGMENT.match(seg):
             raise ValueError(f"{path!r}: bad path segment {seg!r} (names and list indices, "
                              "separated by dots: 'grains.0.shape.s')")
+
+
+def _overlapping(paths: list[str], across: tuple[set, set] | None = None) -> tuple[str, str] | None:
+    """The first two dotted paths of which one is a prefix of the other (``grains.0.shape``
+    and ``grains.0.shape.s``), or equal; with ``across``, only pairs from different sets."""
+    for i, a in enumerate(paths):
+        for b in paths[i + 1:]:
+            if across is not None and not ((a in across[0] and b in across[1]) or (a in across[1] and b in across[0])):
+                continue
+            if b.startswith(a + ".") or a.startswith(b + "."):  # equal keys: reported apart
+                return (a, b)
+    return None
 
 
 def _first_duplicate(values):
@@ -226,12 +247,17 @@ def expand(sweep: SweepSpec) -> list[dict]:
     return [{**p, **c} for p in sweep.points for c in combos]
 
 
-def _resolve_base(sweep: SweepSpec, source: str, root: Path | None) -> dict:
-    if isinstance(sweep.base, dict):
-        return sweep.base
+def _base_path(sweep: SweepSpec, root: Path | None) -> Path:
     path = Path(sweep.base)
     if not path.is_absolute() and root is not None:
         path = root / path
+    return path
+
+
+def _resolve_base(sweep: SweepSpec, source: str, root: Path | None) -> dict:
+    if isinstance(sweep.base, dict):
+        return sweep.base
+    path = _base_path(sweep, root)
     try:
         data = read_json(path)
     except SpecError as exc:
@@ -262,6 +288,14 @@ def load_sweep(spec: "SweepSpec | dict | str | Path", source: str | None = None)
             raise SpecError(format_errors(exc, source).replace("invalid run spec", "invalid sweep spec",
                                                                 1)) from None
     base = _resolve_base(spec, source, root)
+    # relative file paths (a mesh) mean the same files from every working directory: relative
+    # to the base's own file, or to the sweep file for a base written inside it
+    from ..spec import resolve_paths
+
+    if not isinstance(spec.base, dict):
+        base = resolve_paths(base, _base_path(spec, root).parent)
+    elif root is not None:
+        base = resolve_paths(base, root)
     problems: list[str] = []
     points: list[Point] = []
     names: dict[str, tuple] = {}
@@ -283,6 +317,8 @@ def load_sweep(spec: "SweepSpec | dict | str | Path", source: str | None = None)
         except ValueError as exc:
             problems.append(f"{source}: {label}: {exc}")
             continue
+        if root is not None:  # a path an axis or a point gives: relative to the sweep file
+            data = resolve_paths(data, root)
         try:
             run = RunSpec.from_data(data, source=f"{source}: {label}")
         except SpecError as exc:
