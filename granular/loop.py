@@ -25,8 +25,8 @@ from typing import Callable, Iterator
 import numpy as np
 
 from .io import hdf5
-from .record import (RunFile, RunRecord, Totals, analysis_scalars, read_record, read_result,
-                     run_summary, stage_result)
+from .record import (RunFile, RunRecord, Totals, analysis_scalars, check_same_spec, read_record,
+                     read_result, run_summary, stage_result)
 from .results import HISTORY_COLUMNS, RunResult
 
 #: Most re-basings of the reference cell per stage before ``σ_int ≠ σ_ext`` stops it
@@ -296,19 +296,32 @@ class Run:
 
     def irun(self) -> Iterator[Iteration]:
         """Carry out the stages, yielding after every optimizer iteration; the result is
-        :attr:`result` once the generator is exhausted."""
+        :attr:`result` once the generator is exhausted.
+
+        The run file's lock (:func:`granular.io.atomic.locked`) is held throughout: a second
+        run, or ``granular analyze``, on the same file is refused while this one writes it."""
+        if self.out is None:
+            yield from self._irun()
+            return
+        from .io.atomic import locked
+
+        with locked(self.out, "run file"):
+            yield from self._irun()
+
+    def _irun(self) -> Iterator[Iteration]:
         sim, spec = self.sim, self.spec
         rec = self.record
         start_stage, checkpoint = 0, None
         if self.resume:
             data = hdf5.read_run(self.out)
+            check_same_spec(self.out, data, spec)  # the Python API checks as the CLI does
             if data.get("complete"):
                 self.result = read_result(self.out, sim, data)
                 return
             ck = data.get("checkpoint")
             if ck is None:
                 raise hdf5.RunFileError(f"{self.out}: has no checkpoint to resume from")
-            rec = self.record = read_record(data)
+            rec = self.record = read_record(data, source=str(self.out))
             start_stage = int(ck["stage"])
             rec.totals = Totals(int(ck["iterations"]), int(ck["evaluations"]), float(ck["wall_time_s"]))
             state = hdf5.read_state(self.out, shapes=sim.shapes)
@@ -327,6 +340,9 @@ class Run:
                 if checkpoint is not None and int(checkpoint["stage"]) == k and "x" in checkpoint:
                     problem.restore(checkpoint["problem"])
                     x0 = np.asarray(checkpoint["x"], dtype=float)
+                    if x0.shape != problem.x0.shape:
+                        raise hdf5.RunFileError(f"{self.out}: damaged run file: /checkpoint/x has "
+                                                f"shape {x0.shape}, the run needs {problem.x0.shape}")
                     opt_state = checkpoint.get("optimizer")
                     self.base_iterations = int(checkpoint["stage_base_iterations"])
                     self.base_evaluations = int(checkpoint["stage_base_evaluations"])
@@ -451,7 +467,7 @@ class Run:
         measures = sim.protocol.stage_measures(previous, state) if previous is not None else None
         scalars = None
         if sim.protocol.analyses_every_stage and sim.analyses:
-            scalars = analysis_scalars(sim.analyze(state, stage))
+            scalars = analysis_scalars(run_analyses(sim, state, stage)[0])  # a failing one: reported at the end
         rec.add_stage(stage_result(problem, result.x, result, label=stage.label,
                                    deviatoric_ext=stage.deviatoric, measures=measures,
                                    analysis=scalars, message=message), state)
@@ -464,6 +480,11 @@ class Run:
                            time.perf_counter() - self.t_start)
 
     def _finish_run(self, state, stopped) -> RunResult:
+        """The run's result.  The minimized state and the summary are stored first (a
+        complete file), then the analyses run and the file is stored again with them: an
+        analysis that fails is reported (``result.analysis_errors``, kind → message; the
+        command line says so and exits 2) without losing the run, and a ``--resume`` of the
+        file reads the finished run back instead of failing the same way again."""
         sim, rec = self.sim, self.record
         done = rec.stages
         converged = bool(done) and all(d.converged for d in done)
@@ -471,15 +492,35 @@ class Run:
         summary = run_summary(len(sim.species), self.spec, done, rec.totals,
                               time.perf_counter() - self.t_start, protocol=sim.protocol.summarize(done),
                               outcome=outcome, stopped=bool(stopped))
+        if self.file is not None:
+            self.file.save(rec, state, summary, complete=True)
         # the analyses see the stress of the stage that produced the final state
         k_last = max(len(done) - 1, 0)
         last_stage = sim.protocol.resolve(k_last, self.stages[k_last], done[:k_last])
-        analysis = sim.analyze(state, last_stage) if sim.analyses else None
-        if self.file is not None:
+        analysis, errors = run_analyses(sim, state, last_stage)
+        if self.file is not None and analysis:
             self.file.save(rec, state, summary, complete=True, analysis=analysis)
         result = RunResult(state.wrapped(), rec.history_arrays(), summary, list(done), self.spec)
         result.analysis = analysis or {}
+        result.analysis_errors = errors
         return result
+
+
+def run_analyses(sim, state, stage) -> tuple[dict, dict]:
+    """The spec's analyses of ``state`` under ``stage``'s stress, each on its own:
+    ``(results by kind, error message by kind)`` - one that raises does not stop the others."""
+    from .analyses.base import AnalysisInput
+
+    if not sim.analyses:
+        return {}, {}
+    data = AnalysisInput(state, sim.evaluator, stage.pressure, np.asarray(stage.deviatoric))
+    results, errors = {}, {}
+    for a in sim.analyses:
+        try:
+            results[a.kind] = a.compute(data)
+        except (ValueError, ArithmeticError, IndexError, KeyError, NotImplementedError, MemoryError) as exc:
+            errors[a.kind] = f"{type(exc).__name__}: {' '.join(str(exc).split())}"
+    return results, errors
 
 
 def execute(sim, out=None, progress=False, resume=False) -> RunResult:
