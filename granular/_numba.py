@@ -46,8 +46,20 @@ def jit(func=None, *, inline: bool = False, cache: bool = True, parallel: bool =
     if parallel:
         opts = {**opts, "parallel": True}
     if func is None:
-        return lambda f: numba.njit(**opts)(f)
-    return numba.njit(**opts)(func)
+        return lambda f: _compile(f, opts)
+    return _compile(func, opts)
+
+
+def _compile(func, opts: dict):
+    """``numba.njit(**opts)(func)``; where the compiled code cannot be cached (a read-only
+    install and no writable home or ``NUMBA_CACHE_DIR``: numba finds no cache locator), the
+    kernel is compiled without a cache instead of stopping the run (issue #17)."""
+    try:
+        return numba.njit(**opts)(func)
+    except RuntimeError as exc:
+        if not opts.get("cache") or "no locator available" not in str(exc):
+            raise
+        return numba.njit(**{**opts, "cache": False})(func)
 
 
 #: Environment variable read by :func:`thread_count` (and so by ``granular run``).
