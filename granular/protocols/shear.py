@@ -25,8 +25,9 @@ All stage states share the frame and lattice basis of the jammed state, so strai
 and displacements compare like with like.
 
 Each step's deviatoric stress is applied in reference-cell form against the
-cell at the start of that step, so the Cauchy stress reached differs from the
-target by O(strain increment × τ).
+cell at the start of that step; the run loop then re-bases the reference cell and
+minimizes again until the Cauchy stress reached is the target, σ_int = σ_ext, within
+the tolerance (:meth:`granular.loop.Run._balance`).
 """
 from __future__ import annotations
 
