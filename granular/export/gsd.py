@@ -301,9 +301,10 @@ def read_gsd_state(path, frame: int = -1, shapes: list | None = None):
     _import_gsd()
     import gsd.hoomd
 
+    from ..io.inputs import check_input
+
     path = Path(path)
-    if not path.exists():
-        raise OSError(f"{path}: no such file")
+    check_input(path, "GSD file")  # a FIFO, device or folder is refused, never waited on
     try:
         traj = gsd.hoomd.open(str(path), mode="r")
     except (RuntimeError, OSError, ValueError) as exc:

@@ -143,15 +143,22 @@ def read_xyz_state(path, shapes=None):
     from .. import registry
     from ..state import State
 
+    import io
+
+    from ..io.inputs import read_input_text
+
     path = Path(path)
-    if not path.exists():
-        raise OSError(f"{path}: no such file")
-    with open(path, encoding="utf-8") as fh:
+    # a regular file of bounded size, read once (a FIFO or device is refused, never waited on)
+    with io.StringIO(read_input_text(path, "XYZ file")) as fh:
         head = fh.readline()
         try:
             n = int(head.split()[0])
         except (ValueError, IndexError):
-            raise ValueError(f"{path}: first line must be the number of particles, got {head.strip()!r}") from None
+            # the file's own text is not echoed: it may be any file the path pointed at
+            raise ValueError(f"{path}: not an extended-XYZ file (its first line is not a particle "
+                             "count)") from None
+        if n < 1:
+            raise ValueError(f"{path}: not an extended-XYZ file (particle count {n})")
         info = parse_comment(fh.readline())
         rows = [fh.readline().split() for _ in range(n)]
     keys = {k.lower(): k for k in info}

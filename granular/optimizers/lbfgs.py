@@ -42,7 +42,7 @@ _preconditioner = preconditioner
 class LBFGSParams(OptimizerParams):
     """Parameters of :class:`LBFGS`."""
 
-    memory: int = Field(10, ge=1, description="Number of (s, y) pairs kept.")
+    memory: int = Field(10, ge=1, le=1000, description="Number of (s, y) pairs kept (at most 1000).")
     precondition: bool = Field(True, description="Use the problem's diagonal preconditioner in H0.")
     precondition_every: int = Field(
         1, ge=1, description="Refresh the preconditioner every this many iterations.")

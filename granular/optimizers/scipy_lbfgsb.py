@@ -20,7 +20,7 @@ from .base import (Check, IterationInfo, Loop, OptimizeResult, Optimizer, Optimi
 class ScipyLBFGSBParams(OptimizerParams):
     """Parameters of :class:`ScipyLBFGSB`."""
 
-    memory: int = Field(10, ge=1, description="L-BFGS-B ``maxcor``.")
+    memory: int = Field(10, ge=1, le=1000, description="L-BFGS-B ``maxcor`` (at most 1000).")
     precondition: bool = Field(True, description="Optimize in z = x / sqrt(D0).")
     max_linesearch: int = Field(20, ge=1, description="L-BFGS-B ``maxls``.")
     max_restarts: int = Field(100, ge=0, description="Restarts allowed after problem.rebase.")
