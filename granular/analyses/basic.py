@@ -20,6 +20,7 @@ class StressAnalysis(Analysis):
     """
 
     Params = StressParams
+    cost = "cheap"
 
     def compute(self, data: AnalysisInput) -> dict:
         c = contacts_of(data)
@@ -52,6 +53,7 @@ class ContactAnalysis(Analysis):
     """
 
     Params = ContactParams
+    cost = "cheap"
 
     def compute(self, data: AnalysisInput) -> dict:
         from ..contacts import default_min_contacts, rattlers

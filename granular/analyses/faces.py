@@ -276,7 +276,8 @@ class FaceContacts(Analysis):
     Returns (numbers and arrays only): ``applicable``, ``n_grains``,
     ``n_contacts``, ``theta_deg`` (per contact), ``contact_i``, ``contact_j``,
     ``contact_shift``, ``face_i``, ``face_j``, ``face_face`` (per contact),
-    ``n_face_face``, ``Z_ff``, ``angle_deg``; ``kde_theta_deg``, ``kde_density``,
+    ``n_face_face``, ``Z_ff``, ``z_ff`` (per grain: its face–face contacts),
+    ``angle_deg``; ``kde_theta_deg``, ``kde_density``,
     ``kde_bandwidth_deg``, ``n_beyond_theta_max``; ``n_clusters``,
     ``cluster_sizes`` (largest first), ``size_distribution_sizes`` /
     ``size_distribution_counts``, ``largest_cluster``,
@@ -289,6 +290,8 @@ class FaceContacts(Analysis):
     """
 
     Params = FaceContactParams
+    cost = "cheap"
+    applies_to = "polyhedra"
 
     def compute(self, data: AnalysisInput) -> dict:
         from ..kernels.rotation import quat_to_matrix_np
@@ -345,6 +348,8 @@ class FaceContacts(Analysis):
             "theta_deg": theta, "contact_i": ci, "contact_j": cj, "contact_shift": csh,
             "face_i": fa, "face_j": fb, "face_face": ff,
             "n_face_face": int(ff.sum()), "Z_ff": 2.0 * float(ff.sum()) / n_poly, "angle_deg": p.angle_deg,
+            # per grain: its face–face contacts (their mean over the polyhedra is Z_ff)
+            "z_ff": np.bincount(np.concatenate([ci[ff], cj[ff]]), minlength=st.n_grains).astype(np.int64),
             "kde_theta_deg": grid, "kde_density": dens, "kde_bandwidth_deg": float(bw),
             "n_beyond_theta_max": int(m - used),
             "n_clusters": int(len(sizes)), "cluster_sizes": sizes[order],

@@ -108,6 +108,7 @@ class ShapeDescriptors(Analysis):
     """
 
     Params = ShapeParams
+    cost = "cheap"
 
     def compute(self, data: AnalysisInput) -> dict:
         st = data.state

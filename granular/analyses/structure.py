@@ -240,6 +240,7 @@ class RadialDistribution(Analysis):
     """
 
     Params = RDFParams
+    cost = "cheap"
 
     def _r_min(self, state) -> float:
         return float(self.params.r_min) if self.params.r_min is not None else r_min_of(state)
@@ -296,6 +297,7 @@ class TranslationalOrder(Analysis):
     """
 
     Params = TranslationalParams
+    cost = "cheap"
 
     def compute(self, data: AnalysisInput) -> dict:
         st = data.state
@@ -349,6 +351,8 @@ class NematicOrder(Analysis):
     """
 
     Params = NematicParams
+    cost = "cheap"
+    applies_to = "oriented"
 
     def compute(self, data: AnalysisInput) -> dict:
         from ..kernels.rotation import quat_to_matrix_np

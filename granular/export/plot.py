@@ -4,7 +4,7 @@
   |p_int/p - 1|, τ_max/p) against wall time on log–log axes, and, like paper
   Fig. 1(c), the packing fraction, p_int/p_ext and the enthalpy against the
   iteration on a log iteration axis (iterations counted across stages).
-* ``rdf``: g(r) from ``/analysis/rdf`` (run ``granular analyze RUN.h5 rdf`` first).
+* ``rdf``: g(r) from ``/analysis/rdf`` (computed and stored first when the file lacks it).
 * ``shear``: a shear protocol's path — Δτ/p against shear strain (the Lissajous
   curve) and the volumetric strain against pseudo-time, and (like paper Fig. 6) ⟨Z_ff⟩
   and S2 per step where the protocol stored the analyses at every stage.
@@ -12,7 +12,11 @@
   extrapolation to zero depth.
 * ``angles``: the face–face alignment-angle distribution of ``/analysis/face-contacts``
   (the KDE ``kde_theta_deg``/``kde_density`` over a histogram of the per-contact
-  ``theta_deg``), with the face–face threshold ``angle_deg`` (1°) marked (paper Fig. 3).
+  ``theta_deg``), with the face–face threshold ``angle_deg`` (1°) marked (paper Fig. 3);
+  computed and stored first when the file lacks it.
+
+A figure's analysis missing from the run file is computed and stored in it (atomically,
+through ``granular analyze``'s own path), with a note on stderr.
 
 :func:`plot_sweep` draws sweep-level figures from a sweep folder's ``summary.csv``
 (e.g. ⟨Z_ff⟩ and φ against the octahedral-family parameter ``s``, mean ± standard
@@ -56,7 +60,31 @@ def plot_file(path: str | Path, out: str | Path, kind: str = "history") -> dict:
 
     if kind not in KINDS or kind == "all":
         raise ValueError(f"plot: unknown figure {kind!r}; choose from {', '.join(KINDS)}")
+    _compute_missing(path, [kind])
     return _draw(read_run(path), path, out, kind)
+
+
+#: The analysis each figure draws; computed and stored when the run file lacks it.
+NEEDS = {"rdf": "rdf", "angles": "face-contacts"}
+
+
+def _compute_missing(path, kinds) -> list[str]:
+    """Compute and store the analyses the figures ``kinds`` draw and the run file lacks
+    (only those that apply to its grains; a note on stderr).  The g(r) a stored
+    translational-order analysis holds serves the ``rdf`` figure."""
+    from ..analyze import ensure_analyses
+    from ..io.hdf5 import open_run
+
+    names = []
+    with open_run(path) as f:
+        for k in kinds:
+            name = NEEDS.get(k)
+            if name is None or name in names:
+                continue
+            if k == "rdf" and "analysis/translational-order/g" in f:
+                continue
+            names.append(name)
+    return ensure_analyses(path, names, who="granular plot") if names else []
 
 
 def _draw(data, path, out, kind) -> dict:
@@ -99,6 +127,7 @@ def plot_all(path: str | Path, out_dir: str | Path | None = None) -> list[dict]:
     if out_dir.suffix.lower() in (".png", ".pdf", ".svg") and not out_dir.is_dir():
         raise ValueError(f"plot all: --out {out_dir} names a file; give a folder for the figures")
     out_dir.mkdir(parents=True, exist_ok=True)
+    _compute_missing(path, [k for k in KINDS if k != "all"])
     data = read_run(path)  # once for all the figures
     done = []
     for kind in KINDS:

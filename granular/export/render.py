@@ -26,16 +26,19 @@ __all__ = ["render_run", "render_state", "grain_values"]
 
 def grain_values(path, color: str, n: int):
     """``(values, categorical, label)`` for ``--color``: ``species`` (None: use species),
-    ``cluster`` (``/analysis/face-contacts/cluster_label``) or a per-grain dataset."""
+    ``cluster`` (``/analysis/face-contacts/cluster_label``) or a per-grain dataset.  An
+    analysis the colour needs and the file lacks is computed and stored first
+    (:func:`granular.analyze.ensure_analyses`, a note on stderr)."""
     from ..io.hdf5 import open_run
 
     if color == "species":
         return None, True, "species"
+    _compute_missing(path, color)
     with open_run(path) as f:
         if color in ("cluster", "cluster-size"):
             key = "analysis/face-contacts/" + ("cluster_label" if color == "cluster" else "cluster_size")
             if key not in f:
-                raise ValueError(f"{path}: no {key}; run `granular analyze {path} face-contacts` first")
+                raise ValueError(f"{path}: no {key}: the face-contacts analysis needs polyhedral grains")
             vals = np.asarray(f[key][()])
             if color == "cluster":
                 return vals, True, "face-contact cluster"
@@ -48,9 +51,28 @@ def grain_values(path, color: str, n: int):
         if not good:
             what = f"found {found[0]} with shape {f[found[0]].shape}" if found else "no such dataset"
             raise ValueError(f"{path}: --color {color}: need species, cluster or a numeric per-grain "
-                             f"dataset of length {n} (e.g. face-contacts/z_ff); {what}")
+                             f"dataset of length {n} (e.g. face-contacts/cluster_size); {what}")
         vals = np.asarray(f[good[0]][()])
         return vals.astype(float), vals.dtype.kind in "biu", good[0]
+
+
+def _compute_missing(path, color: str) -> None:
+    """Compute and store the analysis ``--color`` reads when the run file lacks it (with a
+    note on stderr): ``face-contacts`` for ``cluster``/``cluster-size``, ``NAME`` for
+    ``NAME/dataset`` when ``NAME`` is a registered analysis."""
+    from .. import registry
+    from ..analyze import ensure_analyses
+
+    if color in ("cluster", "cluster-size"):
+        name = "face-contacts"
+    else:
+        head = color.lstrip("/").split("/")
+        if head[0] == "analysis" and len(head) > 2:
+            head = head[1:]
+        name = head[0] if len(head) > 1 else None
+        if name not in registry.available("analyses"):
+            return
+    ensure_analyses(path, [name], who="granular render")
 
 
 #: Classes of face–face cluster size for ``--color cluster-size`` (lower bounds).
@@ -214,7 +236,7 @@ def render_state(state, out, *, values=None, categorical: bool = True, label: st
 def render_run(path, out, *, color: str = "species", size: float = 8.0, dpi: int = 150) -> dict:
     """Render the final state of a run file; ``color``: ``species``, ``cluster`` (one colour
     per face–face cluster), ``cluster-size`` (by the size of the cluster a grain belongs to,
-    the paper's Figs. 2b and 8b) or a per-grain dataset (e.g. ``face-contacts/z_ff``).  Returns ``out``, ``n_grains``,
+    the paper's Figs. 2b and 8b) or a per-grain dataset (e.g. ``face-contacts/cluster_size``).  Returns ``out``, ``n_grains``,
     ``n_faces``, ``seconds`` (drawing and saving) and ``total_seconds`` (with reading)."""
     try:
         import matplotlib  # noqa: F401
