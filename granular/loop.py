@@ -266,6 +266,7 @@ class Run:
         self.observers: list[Observer] = []
         self.base_iterations = 0
         self.base_evaluations = 0
+        self._started = False
         history = History(spec.output.history_interval)
         self.attach(history)
         if progress is True:
@@ -309,8 +310,13 @@ class Run:
             yield from self._irun()
 
     def _irun(self) -> Iterator[Iteration]:
+        if self._started:
+            raise RuntimeError("a Run is carried out once; build a new Run to run again")
+        self._started = True
         sim, spec = self.sim, self.spec
         rec = self.record
+        if self.file is not None:
+            self.file.last_write = time.perf_counter()  # the first checkpoint counts from here
         start_stage, checkpoint = 0, None
         if self.resume:
             data = hdf5.read_run(self.out)
@@ -321,7 +327,8 @@ class Run:
             ck = data.get("checkpoint")
             if ck is None:
                 raise hdf5.RunFileError(f"{self.out}: has no checkpoint to resume from")
-            rec = self.record = read_record(data, source=str(self.out))
+            rec = self.record = read_record(data, source=str(self.out),
+                                            measures=type(sim.protocol).Measures)
             start_stage = int(ck["stage"])
             rec.totals = Totals(int(ck["iterations"]), int(ck["evaluations"]), float(ck["wall_time_s"]))
             state = hdf5.read_state(self.out, shapes=sim.shapes)
@@ -523,10 +530,5 @@ def run_analyses(sim, state, stage) -> tuple[dict, dict]:
     return results, errors
 
 
-def execute(sim, out=None, progress=False, resume=False) -> RunResult:
-    """Run ``sim``'s protocol (see :meth:`granular.simulation.Simulation.run`)."""
-    return Run(sim, out=out, progress=progress, resume=resume).run()
-
-
 __all__ = ["Run", "Observer", "Iteration", "History", "Progress", "Checkpoints", "WallClock",
-           "FlowGuard", "execute", "HISTORY_COLUMNS"]
+           "FlowGuard", "HISTORY_COLUMNS"]

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .io import hdf5
-from .results import HISTORY_COLUMNS, ProtocolSummary, RunResult, RunSummary, StageResult
+from .results import HISTORY_COLUMNS, ProtocolSummary, RunResult, RunSummary, StageMeasures, StageResult
 from .state import State
 
 
@@ -47,8 +47,7 @@ def stage_result(problem, x: np.ndarray, result, *, label: str, deviatoric_ext, 
     n_rattlers = 0
     try:
         c = state_contacts(state, problem.potential, problem.verlet.broad_phase)
-        if len(c.i):
-            depth = float(np.mean(c.overlap if c.depth is None else c.depth))
+        depth = c.mean_depth()
         rat = rattlers(state.n_grains, c, default_min_contacts(state))
         n_rattlers, z_mean = rat.n_rattlers, rat.contact_number
     except NotImplementedError:
@@ -197,17 +196,18 @@ def check_same_spec(path, data: dict, spec) -> None:
                                 "the spec it was started with, or write to another file")
 
 
-def read_record(data: dict, source: str = "run file") -> RunRecord:
-    """The :class:`RunRecord` stored in a run file (``data`` from :func:`hdf5.read_run`);
-    a stage whose figures are missing or wrong is a :class:`~granular.io.hdf5.RunFileError`
-    naming ``source`` and the stage."""
+def read_record(data: dict, source: str = "run file",
+                measures: type[StageMeasures] | None = None) -> RunRecord:
+    """The :class:`RunRecord` stored in a run file (``data`` from :func:`hdf5.read_run`;
+    ``measures``: the protocol's stage-measures model); a stage whose figures are missing or
+    wrong is a :class:`~granular.io.hdf5.RunFileError` naming ``source`` and the stage."""
     rec = RunRecord()
     for k in range(len(data.get("stages", {}))):
         st = dict(data["stages"][str(k)])
         arrays = {key: st.pop(key) for key in ("cell_matrix", "fractional", "orientations")
                   if isinstance(st.get(key), np.ndarray)}
         try:
-            rec.stages.append(StageResult.from_flat(st))
+            rec.stages.append(StageResult.from_flat(st, measures))
         except (ValueError, TypeError, KeyError) as exc:
             raise hdf5.RunFileError(f"{source}: damaged run file: /stages/{k} {_first_problem(exc)}") from None
         rec.stage_states.append(arrays or None)
@@ -255,11 +255,12 @@ def read_result(path, sim=None, data: dict | None = None) -> RunResult:
         from .spec import RunSpec
 
         spec = RunSpec.from_stored(data.get("spec"), source=f"{path} (stored spec)")
-        shapes, summary_model = spec.shapes, registry.load("protocols", spec.protocol["kind"]).Summary
+        shapes, protocol = spec.shapes, registry.load("protocols", spec.protocol["kind"])
     else:
-        spec, shapes, summary_model = sim.spec, sim.shapes, type(sim.protocol).Summary
+        spec, shapes, protocol = sim.spec, sim.shapes, type(sim.protocol)
+    summary_model = protocol.Summary
     state = hdf5.read_state(path, shapes=shapes)
-    rec = read_record(data, source=str(path))
+    rec = read_record(data, source=str(path), measures=protocol.Measures)
     try:
         summary = read_summary(hdf5.read_attributes(path), summary_model)
     except (ValueError, TypeError, KeyError) as exc:

@@ -27,28 +27,39 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, SerializeAsAny
 
 #: Columns of the recorded history, in order.
 HISTORY_COLUMNS = ("stage", "iteration", "evaluations", "wall_time_s", "enthalpy", "energy", "density",
                    "p_int", "pressure_ratio", "max_shear_ratio", "force", "torque", "stress",
                    "n_contacts")
 
-#: Figures every run summary has (the rest depend on the stages run and the protocol).
-SUMMARY_KEYS = ("n_grains", "density", "pressure_ext", "pressure_ratio", "max_shear_ratio",
-                "iterations", "evaluations", "wall_time_s", "converged")
+#: Root attributes of a run file that are not summary figures.
+FILE_ATTRIBUTES = frozenset({"format", "format_version", "spec", "complete", "provenance"})
 
 
 class _Record(BaseModel):
-    """A frozen, strict record with a read-only mapping view (``r["key"]``, ``r.get``,
-    ``keys``, ``items``, ``dict(r)``) over its flat figures."""
+    """A frozen, strict record with a read-only mapping view over its flat figures
+    (``r["key"]``, ``r.get``, ``key in r``, ``keys``, ``items``, ``for key in r``,
+    ``dict(r)``), as the plain dicts of earlier versions offered.
+
+    The keys are the figures that are set; a record may declare fields that are keys even
+    when unset (:meth:`_always_shown`: a protocol's figures, ``None`` where it could not
+    compute them, as ``null`` in the ``--json`` line)."""
 
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=True)
 
     # -- the flat mapping view ------------------------------------------------
     def flat(self) -> dict[str, Any]:
-        """The figures as one flat dict (nested records merged in, ``None`` fields kept)."""
+        """Every figure as one flat dict (nested records merged in, unset ones as ``None``)."""
         return {k: getattr(self, k) for k in type(self).model_fields}
+
+    def _always_shown(self) -> frozenset:
+        return frozenset()
+
+    def keys(self) -> list[str]:
+        always = self._always_shown()
+        return [k for k, v in self.flat().items() if v is not None or k in always]
 
     def __getitem__(self, key: str):
         flat = self.flat()
@@ -57,19 +68,20 @@ class _Record(BaseModel):
         return flat[key]
 
     def get(self, key: str, default=None):
-        v = self.flat().get(key, default)
-        return default if v is None else v
+        flat = self.flat()
+        return flat[key] if key in flat and key in self.keys() else default
 
     def __contains__(self, key) -> bool:
-        return self.flat().get(key) is not None
+        return key in self.keys()
 
-    def keys(self):
-        return [k for k, v in self.flat().items() if v is not None]
+    def __iter__(self):  # the keys, as a dict's (pydantic's own iteration is not used here)
+        return iter(self.keys())
 
-    def values(self):
-        return [self.flat()[k] for k in self.keys()]
+    def values(self) -> list:
+        flat = self.flat()
+        return [flat[k] for k in self.keys()]
 
-    def items(self):
+    def items(self) -> list[tuple[str, Any]]:
         flat = self.flat()
         return [(k, flat[k]) for k in self.keys()]
 
@@ -77,19 +89,23 @@ class _Record(BaseModel):
         return len(self.keys())
 
     def to_dict(self) -> dict[str, Any]:
-        """The flat figures without unset (``None``) entries: what the run file's attributes
-        and the ``--json`` line hold."""
+        """The flat figures that are keys: what the run file's attributes and the ``--json``
+        line hold."""
         return dict(self.items())
 
     @classmethod
     def from_flat(cls, data: dict) -> "_Record":
-        """Rebuild from a flat dict (:meth:`to_dict`, or a run file's attributes); keys that
-        are not figures of this record are ignored."""
-        return cls.model_validate({k: v for k, v in data.items() if k in cls.model_fields})
+        """Rebuild from a flat dict (:meth:`to_dict`); a key that is not a figure of this
+        record is an error (nothing is dropped silently)."""
+        return cls.model_validate(dict(data))
 
     def same_as(self, other: "_Record") -> bool:
-        """Equal figure by figure, NaN equal to NaN (round-trip tests)."""
-        return type(self) is type(other) and _same(self.to_dict(), other.to_dict())
+        """Equal field by field (nested records too, with their types), NaN equal to NaN
+        (round-trip tests)."""
+        return type(self) is type(other) and _same(self._fields(), other._fields())
+
+    def _fields(self) -> dict:
+        return {k: getattr(self, k) for k in type(self).model_fields}
 
 
 def _same(a, b) -> bool:
@@ -97,8 +113,8 @@ def _same(a, b) -> bool:
         return a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
     if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
         return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b))
-    if isinstance(a, _Record) and isinstance(b, _Record):
-        return a.same_as(b)
+    if isinstance(a, _Record) or isinstance(b, _Record):
+        return isinstance(a, _Record) and isinstance(b, _Record) and a.same_as(b)
     if isinstance(a, float) and isinstance(b, float) and math.isnan(a) and math.isnan(b):
         return True
     return type(a) is type(b) and a == b
@@ -108,7 +124,11 @@ Matrix3 = list[list[float]]
 
 
 class ProtocolSummary(_Record):
-    """Base of a protocol's own summary figures (none for a plain jam)."""
+    """Base of a protocol's own summary figures (none for a plain jam); every declared
+    figure is a key, ``None`` where the protocol could not compute it."""
+
+    def _always_shown(self) -> frozenset:
+        return frozenset(type(self).model_fields)
 
 
 class StageMeasures(_Record):
@@ -145,8 +165,9 @@ class StageResult(_Record):
     stress_int: Matrix3 = Field(description="Internal stress σ_int = W/V.")
     cell_width_ratio: float = Field(description="The cell's thinnest width over the largest grain's "
                                     "interaction diameter (below 1 a grain touches its own image).")
-    measures: dict[str, float] = Field(default_factory=dict, description="The protocol's stage "
-                                       "measures (e.g. the non-affine displacement since the last stage).")
+    measures: dict[str, float | int | bool] = Field(
+        default_factory=dict, description="The protocol's stage measures (its ``Measures`` model's "
+        "figures, e.g. the non-affine displacement since the last stage).")
     analysis: dict[str, float | int | bool] = Field(
         default_factory=dict, description="Scalars of the analyses run after this stage, keyed "
         "'<analysis kind>.<figure>'.")
@@ -158,12 +179,18 @@ class StageResult(_Record):
         return out
 
     @classmethod
-    def from_flat(cls, data: dict) -> "StageResult":
+    def from_flat(cls, data: dict, measures: type[StageMeasures] | None = None) -> "StageResult":
+        """Rebuild from a flat dict (:meth:`to_dict`, a run file's stage attributes): keys with a
+        dot are analysis scalars; the other keys that are not common figures are the protocol's
+        measures, validated by its ``measures`` model when given (a name it does not declare is
+        an error), else kept as they are."""
         own = {k: v for k, v in data.items() if k in cls.model_fields and k not in ("measures", "analysis")}
         extra = {k: v for k, v in data.items() if k not in cls.model_fields}
         analysis = {k: v for k, v in extra.items() if "." in k}
-        measures = {k: float(v) for k, v in extra.items() if "." not in k}
-        return cls.model_validate({**own, "measures": measures, "analysis": analysis})
+        found = {k: v for k, v in extra.items() if "." not in k}
+        if measures is not None and found:
+            found = measures.model_validate(found).to_dict()
+        return cls.model_validate({**own, "measures": found, "analysis": analysis})
 
 
 class RunSummary(_Record):
@@ -199,18 +226,26 @@ class RunSummary(_Record):
     warning: str | None = None
     modulus: float | None = Field(None, description="The overlap-volume potential's Y.")
     epsilon: float | None = Field(None, description="The harmonic potential's ε.")
-    protocol: ProtocolSummary = Field(default_factory=ProtocolSummary,
-                                      description="The protocol's own figures.")
+    protocol: SerializeAsAny[ProtocolSummary] = Field(default_factory=ProtocolSummary,
+                                                      description="The protocol's own figures.")
 
     def flat(self) -> dict[str, Any]:
         out = {k: getattr(self, k) for k in type(self).model_fields if k != "protocol"}
         out.update(self.protocol.flat())
         return out
 
+    def _always_shown(self) -> frozenset:
+        return self.protocol._always_shown()
+
     @classmethod
     def from_flat(cls, data: dict, protocol_summary: type[ProtocolSummary] = ProtocolSummary) -> "RunSummary":
+        """Rebuild from a flat dict (:meth:`to_dict`, or a run file's root attributes, whose
+        :data:`FILE_ATTRIBUTES` are skipped) with the protocol's ``protocol_summary`` model;
+        a key that is neither a common nor a protocol figure is an error."""
+        data = {k: v for k, v in data.items() if k not in FILE_ATTRIBUTES}
         own = {k: v for k, v in data.items() if k in cls.model_fields and k != "protocol"}
-        return cls.model_validate(own).with_protocol(protocol_summary.from_flat(data))
+        rest = {k: v for k, v in data.items() if k not in own}
+        return cls.model_validate(own).with_protocol(protocol_summary.from_flat(rest))
 
     def with_protocol(self, proto: ProtocolSummary) -> "RunSummary":
         """This summary with the protocol's figures ``proto``."""
@@ -249,5 +284,10 @@ def history_arrays(columns: dict) -> dict[str, np.ndarray]:
     return {c: np.asarray(columns.get(c, [])) for c in HISTORY_COLUMNS}
 
 
-#: Names a protocol summary may not use (they are common figures of every run).
-RESERVED = frozenset(RunSummary.model_fields) | frozenset(StageResult.model_fields)
+#: Figures every run summary has (the rest depend on the stages run and the protocol).
+SUMMARY_KEYS = tuple(k for k, f in RunSummary.model_fields.items() if f.is_required())
+
+#: Names a protocol's figures may not use: the common figures, the run file's own root
+#: attributes, and the names of the records' methods.
+RESERVED = (frozenset(RunSummary.model_fields) | frozenset(StageResult.model_fields) | FILE_ATTRIBUTES
+            | frozenset(n for n in dir(_Record) if not n.startswith("_")))

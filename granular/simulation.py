@@ -14,7 +14,7 @@ import numpy as np
 
 from . import registry
 from .enthalpy import EnthalpyProblem, StepLimits, Tolerances
-from .results import HISTORY_COLUMNS, RunResult  # noqa: F401  (re-exported: older imports)
+from .results import RunResult
 from .spec import FileStart, RunSpec
 from .state import State
 

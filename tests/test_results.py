@@ -154,3 +154,72 @@ def test_files_of_older_versions_stay_readable(tmp_path):
     assert again.returncode == 0, again.stderr
     ana = run_cli("analyze", out, "stress", "--json")
     assert ana.returncode == 0, ana.stderr
+
+
+def test_text_that_looks_like_json_reads_back_as_text(tmp_path):
+    """A stop reason is free text (an observer's); one that looks like JSON must not be
+    decoded (or make the file unreadable) when read back."""
+    from granular.loop import Run
+
+    for text in ("[1, 2]", '{"a": 1}', "null", '"quoted"'):
+        out = tmp_path / "json-like.h5"
+        run = Run(Simulation(_spec("hydrostatic")), out=out)
+        run.attach(lambda ev, t=text: t if ev.info.iteration >= 3 else None)
+        first = run.run()
+        assert first.stages[0].message == text
+        again = read_result(out)
+        assert again.stages[0].message == text and again.summary["message"] == text
+        assert again.summary.same_as(first.summary)
+
+
+def test_mapping_view_behaves_like_the_old_dicts():
+    res = granular.run(_spec("pressure-ladder"))
+    s = res.summary
+    assert list(s) == s.keys() and all(s[k] is not None or k in type(s.protocol).model_fields for k in s)
+    json.dumps(dict(s))  # plain values
+    assert {k: s[k] for k in s} == s.to_dict()
+    # every declared protocol figure is a key, None where not computed (``null`` in --json)
+    assert set(type(s.protocol).model_fields) <= set(s.keys())
+    dumped = s.model_dump()
+    assert dumped["protocol"]["jamming_density"] == s["jamming_density"]  # not dropped
+
+
+def test_a_failed_fit_keeps_its_keys(tmp_path):
+    from granular.protocols.ladder import LadderSummary
+
+    summ = RunSummary(n_grains=1, density=0.5, pressure_ext=1.0, pressure_ratio=1.0, max_shear_ratio=0.0,
+                      iterations=1, evaluations=1, wall_time_s=0.1, converged=False,
+                      stages=1).with_protocol(LadderSummary())
+    assert "jamming_density" in summ and summ["jamming_density"] is None
+    back = RunSummary.from_flat(summ.to_dict(), LadderSummary)
+    assert back.same_as(summ)
+
+
+def test_reading_with_the_wrong_model_is_an_error():
+    from granular.protocols.ladder import LadderSummary
+
+    summ = RunSummary(n_grains=1, density=0.5, pressure_ext=1.0, pressure_ratio=1.0, max_shear_ratio=0.0,
+                      iterations=1, evaluations=1, wall_time_s=0.1, converged=True,
+                      stages=1).with_protocol(LadderSummary(jamming_density=0.6))
+    with pytest.raises(ValueError):
+        RunSummary.from_flat(summ.to_dict())  # the plain model does not declare jamming_density
+
+
+def test_measures_are_validated_by_the_protocols_model():
+    from granular.protocols.shear import RearrangementMeasures
+
+    flat = {"label": "t1", "converged": True, "message": "m", "iterations": 1, "evaluations": 1,
+            "density": 0.5, "pressure_ext": 1.0, "deviatoric_ext": [[0.0] * 3] * 3, "pressure_ratio": 1.0,
+            "max_shear_ratio": 0.0, "force_residual": 0.0, "torque_residual": 0.0, "stress_residual": 0.0,
+            "enthalpy": 0.0, "energy": 0.0, "n_contacts": 0, "mean_contact_depth": 0.0,
+            "contact_number": 0.0, "n_rattlers": 0, "cell": np.eye(3).tolist(),
+            "stress_int": np.eye(3).tolist(), "cell_width_ratio": 2.0,
+            "nonaffine_rms": 0.1, "nonaffine_max": 0.2, "rotation_rms": 0.0}
+    st = StageResult.from_flat(flat, RearrangementMeasures)
+    assert st.measures == {"nonaffine_rms": 0.1, "nonaffine_max": 0.2, "rotation_rms": 0.0}
+    with pytest.raises(ValueError):
+        StageResult.from_flat({**flat, "undeclared": 1.0}, RearrangementMeasures)
+
+
+def test_reserved_names_cover_the_file_and_the_methods():
+    assert {"spec", "complete", "provenance", "keys", "values", "items", "get"} <= RESERVED

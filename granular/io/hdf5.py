@@ -44,6 +44,8 @@ def _attr(v):
         return "null"
     if isinstance(v, (np.floating, np.integer, np.bool_)):
         return v.item()
+    if isinstance(v, str) and (v[:1] in '[{"' or v == "null"):
+        return json.dumps(v)  # a text that would read back as JSON is stored quoted
     return v
 
 
@@ -146,7 +148,7 @@ def _read_tree(g) -> dict:
 def _parse(v):
     if isinstance(v, bytes):
         v = v.decode()
-    if isinstance(v, str) and v[:1] in "[{" or v == "null":
+    if isinstance(v, str) and v[:1] in '[{"' or v == "null":
         try:
             return json.loads(v)
         except (json.JSONDecodeError, TypeError):
