@@ -1,8 +1,9 @@
 """Typed results of a run: what a stage and a whole run report, and the history columns.
 
 A leaf module (it imports nothing of granular's): the run loop writes these values,
-the run file stores them whole, and every reader — resume, ``granular analyze``,
-plots, sweeps — gets the same typed values back.
+the run file stores them whole, and :func:`granular.record.read_result` (resume,
+``granular run --resume``, the Python API) gives the same typed values back.  (Plots,
+sweep tables and ``granular analyze`` still read the file's attributes as plain values.)
 
 * :class:`StageResult` — one minimization: convergence, residuals, density, contacts,
   the cell and the internal stress in the caller's frame, plus the protocol's own
@@ -269,6 +270,8 @@ class RunResult:
     spec : RunSpec
     analysis : dict
         Results of the spec's analyses on the final state, by analysis kind.
+    analysis_errors : dict
+        The message of each analysis that failed, by kind (the run is kept all the same).
     """
 
     state: Any
@@ -277,6 +280,7 @@ class RunResult:
     stages: list
     spec: Any
     analysis: dict = field(default_factory=dict)
+    analysis_errors: dict = field(default_factory=dict)
 
 
 def history_arrays(columns: dict) -> dict[str, np.ndarray]:

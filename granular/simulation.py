@@ -123,10 +123,3 @@ class Simulation:
         from .loop import Run
 
         return Run(self, out=out, progress=progress, resume=resume).run()
-
-    def analyze(self, state: State, stage) -> dict:
-        """The spec's analyses of ``state`` under ``stage``'s external stress, by kind."""
-        from .analyses.base import AnalysisInput
-
-        data = AnalysisInput(state, self.evaluator, stage.pressure, np.asarray(stage.deviatoric))
-        return {a.kind: a.compute(data) for a in self.analyses}

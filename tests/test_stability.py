@@ -395,7 +395,7 @@ def test_coincident_sphere_centres_are_not_reported_converged():
     d = pb.state(res.x).fractional
     separated = not np.array_equal(d[0], d[1])
     assert separated or not res.converged
-    assert not res.converged and res.message  # a clean stop (the runner explains it, see below)
+    assert not res.converged and res.message  # a clean stop (the run loop explains it, see below)
     assert pb.coincident_pairs(res.x) == 1
 
 
@@ -658,7 +658,7 @@ def test_skewed_cell_random_tetrahedra_converge():
     assert abs(rr["pressure_ratio"] - 1) <= TOL
 
 
-def test_coincident_centres_explained_by_the_runner(tmp_path):
+def test_coincident_centres_explained_by_the_run_loop(tmp_path):
     """Through `granular.run` (a file start), the stop message names the cause."""
     from granular.io.hdf5 import write_run
 
