@@ -5,6 +5,7 @@ Usage::
     granular sweep examples/sweeps/paper_tetrahedra.json --out /tmp/paper_tetrahedra --workers 2
     ...                                   # one sweep per examples/sweeps/paper_*.json (see SWEEPS)
     python docs/gen_results.py [ROOT]     # ROOT holds the paper_* folders (default /tmp)
+    python docs/gen_results.py --partial ROOT   # print only the rows of the folders ROOT has
 
 Each folder's ``summary.csv`` (rebuilt from its HDF5 files by the sweep) is read, and the run
 files themselves where a figure needs more than the summary (ladder stages, shear paths, the
@@ -31,12 +32,15 @@ SWEEPS = {
     "paper_tetrahedra_fixed_shape_400": "400 tetrahedra, fixed-shape (cubic) cell (Fig. 3a)",
     "paper_tetrahedra_ladder": "100 tetrahedra, jamming threshold φ_J by a pressure ladder (Fig. 2b)",
     "paper_tetrahedra_ladder_400": "400 tetrahedra, jamming threshold φ_J by a pressure ladder (Fig. 2b)",
+    "paper_tetrahedra_ladder_deep": "100 tetrahedra, pressure ladder 1e-4 → 1e-8 Y, φ_J with fit-form systematics",
+    "paper_tetrahedra_ladder_deep_400": "400 tetrahedra, pressure ladder 1e-4 → 1e-8 Y, φ_J with fit-form systematics",
     "paper_cubes_variable": "100 cubes, variable cell (Fig. 5)",
     "paper_cubes_400": "400 cubes, variable cell (Fig. 5)",
     "paper_cubes_1600": "1600 cubes, variable cell (Fig. 5)",
     "paper_octahedral": "100 grains of the octahedral family s = 0…1 (Figs. 7, 8)",
     "paper_octahedral_400": "400 grains of the octahedral family s = 0…1 (Figs. 7, 8)",
     "paper_octahedral_ladder_200": "200 grains of the octahedral family, φ_J by a pressure ladder (Fig. 7b)",
+    "paper_octahedral_ladder_deep_200": "200 grains of the octahedral family, ladder 1e-4 → 1e-8 Y (Fig. 7b)",
     "paper_tetrahedra_oscillatory_shear": "100 tetrahedra, oscillatory shear (Fig. 4)",
     "paper_tetrahedra_oscillatory_shear_fixed_cell":
         "100 tetrahedra jammed in a fixed-shape cell, then sheared with the cell free, Δτ/p = 2e-3 (Fig. 4)",
@@ -53,13 +57,18 @@ def _spec_path(name: str) -> str:
 
 
 COLUMNS = [("density", "φ (p = 1e-4 Y)", "{:.4f}"), ("contacts.contact_number", "Z", "{:.2f}"),
-           ("face-contacts.Z_ff", "⟨Z_ff⟩", "{:.2f}"), ("translational-order.T", "T (r_min = R_min)", "{:.3f}"),
-           ("translational-order.T_noise_floor", "noise floor", "{:.3f}"),
-           ("T2", "T (r_min = 2R_min)", "{:.3f}"), ("T2_noise_floor", "noise floor", "{:.3f}"),
+           ("face-contacts.Z_ff", "⟨Z_ff⟩", "{:.2f}"),
+           ("T_literal", "T literal ([1, 4] inradii)", "{:.3f}"), ("T_literal_noise_floor", "noise floor", "{:.3f}"),
+           ("T_paper", "T paper-comparable ([2, 8] inradii)", "{:.3f}"),
+           ("T_paper_noise_floor", "noise floor", "{:.3f}"),
            ("nematic.S2", "S2", "{:.3f}"), ("face-contacts.largest_cluster_fraction", "largest ff cluster", "{:.2f}"),
            ("face-contacts.percolates", "percolates", "{}"), ("jamming_density", "φ_J", "{:.4f}"),
-           ("jamming_density_error", "± fit", "{:.4f}"), ("G_over_p", "G/p", "{:.3g}"),
-           ("yield_stress_ratio", "yield τ/p", "{:.3g}"), ("contraction_stress_ratio", "contraction onset τ/p", "{:.3g}"),
+           ("jamming_density_error", "± stat", "{:.4f}"), ("jamming_density_systematic", "± sys (fit forms)", "{:.4f}"),
+           ("overlap-free-density.density_overlap_free", "φ overlap-free (last stage)", "{:.4f}"),
+           ("G_over_p", "G/p", "{:.3g}"),
+           ("yield_stress_ratio", "yield τ/p (strain jump, k = 10)", "{:.3g}"),
+           ("nonaffine_event_stress_ratio", "first non-affine event τ/p", "{:.3g}"),
+           ("contraction_stress_ratio", "contraction onset τ/p", "{:.3g}"),
            ("residual_strain", "ε_xy after unloading", "{:.2g}"), ("outcome", "outcome", "{}"),
            ("pressure_ratio", "p_int/p", "{:.6f}"), ("max_shear_ratio", "τ_max/p", "{:.1e}"),
            ("iterations", "iterations", "{:.0f}"), ("wall_time_s", "wall s", "{:.0f}")]
@@ -82,21 +91,22 @@ def _fmt(v, f):
     return "—" if math.isnan(x) else f.format(x)
 
 
-def _t_from_2rmin(d) -> tuple[float, float]:
-    """T integrated over [2 R_min, 4 R_min] from the g(r) stored by translational-order in the
-    run data ``d``, and its counting-noise floor over the same limits."""
-    from granular.analyses.structure import ideal_gas_abs_deviation, translational_order
+def _t_readings(h5: Path, d) -> dict:
+    """T of the run's final state under both readings (docs/results.md, "Translational order"),
+    as the translational-order analysis computes them now (also for files written before the
+    paper-comparable reading existed): ``T_literal`` on [1, 4] inradii, ``T_paper`` on [2, 8]
+    inradii, each with 60 bins on [0, 4 R_min] of its reading and its counting-noise floor."""
+    import granular
+    from granular.analyses.base import AnalysisInput
+    from granular.analyses.structure import TranslationalOrder
+    from granular.io.hdf5 import read_state
 
-    a = d.get("analysis", {}).get("translational-order")
-    if not a or "g" not in a:
-        return float("nan"), float("nan")
-    rm, hi = float(a["r_min"]), float(a["integration_upper"])
-    r = np.asarray(a["r"], dtype=float)
-    T = translational_order(r, np.asarray(a["g"]), 2.0 * rm, hi)
-    n = int(np.asarray(d["state"]["positions"]).shape[0])
-    vol = abs(float(np.linalg.det(np.asarray(d["state"]["cell"], dtype=float))))
-    floor = ideal_gas_abs_deviation(np.linspace(0.0, hi, r.size + 1), n, vol)
-    return T, translational_order(r, floor, 2.0 * rm, hi)
+    if not d.get("analysis", {}).get("translational-order"):
+        return {}
+    st = read_state(h5, shapes=[granular.shapes.create("tetrahedron")])
+    out = TranslationalOrder().compute(AnalysisInput(st, None, 1.0, np.zeros((3, 3))))
+    return {k: out[k] for k in ("T_literal", "T_literal_noise_floor", "bin_width_literal", "T_paper",
+                                "T_paper_noise_floor", "bin_width_paper", "inradius")}
 
 
 T_WINDOWS = ((1, 4), (2, 4), (2, 8))   # integration windows of T, in R_min
@@ -133,7 +143,7 @@ def t_windows(folder: Path) -> list[str]:
     if not vals:
         return []
     f = lambda v: f"{np.mean(v):.3f} ± {np.std(v, ddof=1):.3f}" if len(v) > 1 else f"{v[0]:.3f}"  # noqa: E731
-    rows = ["| window | " + " | ".join(f"T, bin R_min/{per:g}" for per in T_BINS)
+    rows = ["| window (inradii = the literal R_min) | " + " | ".join(f"T, bin R_min/{per:g}" for per in T_BINS)
             + " | " + " | ".join(f"noise floor, bin R_min/{per:g}" for per in T_BINS) + " |",
             "|---|" + "---|" * (2 * len(T_BINS))]
     for lo, up in T_WINDOWS:
@@ -156,6 +166,7 @@ def _shear_extras(d) -> dict:
     out = {"residual_strain": float(eps[-1]) if eps.size and abs(tau[-1]) < 1e-12 * p else float("nan")}
     ev = shear_events(d)
     out.update({"yield_stress_ratio": ev["yield_stress_ratio"], "contraction_stress_ratio": ev["contraction_stress_ratio"],
+                "nonaffine_event_stress_ratio": ev["nonaffine_event_stress_ratio"],
                 "largest_ratio": ev["largest_rearrangement_stress_ratio"], "largest_size": ev["largest_rearrangement_ratio"],
                 "G_over_p": ev["shear_modulus"] / p, "G_after_yield_over_p": ev["shear_modulus_after_yield"] / p})
     return out
@@ -172,11 +183,13 @@ def load(folder: Path) -> list[dict]:
             d = read_run(h5)  # once per run: T, shear figures and the jammed stage come from it
             r["_jammed"] = d.get("stages", {}).get("0", {})
             if r.get("translational-order.T") not in (None, ""):
-                r["T2"], r["T2_noise_floor"] = _t_from_2rmin(d)
+                r.update(_t_readings(h5, d))
             if "shear_strain" in d and "volumetric_strain" in d:
                 r.update(_shear_extras(d))
             r.setdefault("shear_steps", d.get("shear_steps"))
-            for k in ("jamming_density", "jamming_density_error", "shear_modulus", "yield_stress_ratio",
+            for k in ("jamming_density", "jamming_density_error", "jamming_density_systematic",
+                      "jamming_density_two_lowest", "jamming_density_quadratic", "jamming_density_power",
+                      "shear_modulus", "yield_stress_ratio",
                       "yield_step", "contraction_stress_ratio", "contraction_step", "outcome"):
                 if k in d and r.get(k) in (None, ""):
                     r[k] = d[k]
@@ -314,26 +327,31 @@ def _n(rows) -> str:
 
 
 def _shear_rows(rows, step) -> list[str]:
-    """One line per seed: the jammed state, the yield step (non-affine jump), the onset of
-    contraction, or how the path ended."""
+    """One line per seed: the jammed state, the yield by the one criterion (a strain jump above
+    k/G, docs/physics.md), then the diagnostics (first and largest non-affine events, the onset
+    of contraction) or how the path ended."""
     per = []
     for r in rows:
         st0 = r.get("_jammed", {})
         phi0, s20 = _num(st0.get("density")), _num(st0.get("nematic.S2"))
         head = f"seed {r['seed']} (φ = {phi0:.3f}" + (f", S2 = {s20:.2f}" if np.isfinite(s20) else "") + "): "
         y, c = _num(r.get("yield_stress_ratio")), _num(r.get("contraction_stress_ratio"))
-        bits = [f"first plastic event {y:.4g}" if np.isfinite(y) else "no plastic event"]
-        big, size = _num(r.get("largest_ratio")), _num(r.get("largest_size"))
-        if np.isfinite(y) and np.isfinite(big) and big != y:
-            bits.append(f"largest {big:.4g} ({size:.0f}× the median step)")
-        elif np.isfinite(y) and np.isfinite(size):
-            bits[-1] += f" ({size:.0f}×, the largest)"
+        bits = [f"yield {y:.4g}" if np.isfinite(y) else "no yield"]
+        diag = []
+        first, big, size = (_num(r.get("nonaffine_event_stress_ratio")), _num(r.get("largest_ratio")),
+                            _num(r.get("largest_size")))
+        if np.isfinite(first):
+            diag.append(f"first non-affine event {first:.4g}")
+        if np.isfinite(big):
+            diag.append(f"largest {big:.4g} ({size:.0f}× the median step)")
         if np.isfinite(c):
-            bits.append(f"contraction from {c:.4g}")
+            diag.append(f"contraction from {c:.4g}")
+        if diag:
+            bits.append("diagnostics: " + ", ".join(diag))
         if r.get("outcome") != "completed":
             n = int(_num(r.get("shear_steps"))) if np.isfinite(_num(r.get("shear_steps"))) else 0
             bits.append(f"flowed at step {n} (τ/p = {step * n:.4g})" if n else str(r.get("outcome")))
-        per.append(head + ", ".join(bits))
+        per.append(head + "; ".join(bits))
     return per
 
 
@@ -350,12 +368,21 @@ def comparison(data: dict) -> list[str]:
         rows.append((quantity, paper, value, _n(get(folder)) if folder in data else "—",
                      wall(get(folder)) if with_wall and folder in data else "—", folder))
 
-    for f in ("paper_tetrahedra_ladder", "paper_tetrahedra_ladder_400"):
+    for f, span in (("paper_tetrahedra_ladder", "1e-4→1e-6"), ("paper_tetrahedra_ladder_400", "1e-4→1e-6"),
+                    ("paper_tetrahedra_ladder_deep", "1e-4→1e-8"), ("paper_tetrahedra_ladder_deep_400", "1e-4→1e-8")):
         lad = get(f)
         m, s, n = stat(lad, "jamming_density", conv)
         fe = stat(lad, "jamming_density_error", conv)[0]
-        add("φ_J tetrahedra (ladder 1e-4→1e-6 Y, 3-point fit)", "0.627 (N = 100–1600, 4 seeds each)",
-            f, ms(m, s, n) + (f"; fit error ≈ {fe:.3f}" if n else ""))
+        sy = stat(lad, "jamming_density_systematic", conv)[0]
+        free = stat(lad, "overlap-free-density.density_overlap_free", conv)
+        value = ms(m, s, n) + (f"; stat (fit) ± {fe:.3f}" if n else "")
+        if n and np.isfinite(sy):
+            value += f"; sys (fit forms) ± {sy:.3f}"
+        if free[2]:
+            value += f"; overlap-free density at the lowest p {ms(*free)}"
+        add(f"φ_J tetrahedra (ladder {span} Y; criterion: intercept of the line φ(δ̄) through the 3 lowest "
+            "pressures; stat = its standard error, sys = half the spread of 4 fit forms)",
+            "0.627 (N = 100–1600, 4 seeds each)", f, value)
     olad = get("paper_octahedral_ladder_200")
     for k, sv in enumerate(("0.0", "0.25", "0.5", "0.75", "1.0")):
         at = [r for r in olad if _num(r["grains.0.shape.s"]) == float(sv)]
@@ -369,10 +396,12 @@ def comparison(data: dict) -> list[str]:
         add("φ at p = 1e-4 Y, tetrahedra (not φ_J)", "— (φ_J is the zero-depth limit)",
             f, ms(*stat(get(f), "density", conv)))
     for f in ("paper_tetrahedra", "paper_tetrahedra_400", "paper_tetrahedra_1600"):
-        add("T tetrahedra, r_min = R_min (the spec's definition, default)", "0.064 (N = 1600)", f,
-            ms(*stat(get(f), "translational-order.T", conv)), with_wall=False)
-        add("T tetrahedra, r_min = 2R_min (`lower = 2`)", "0.064 (N = 1600)", f,
-            ms(*stat(get(f), "T2", conv)) + f"; noise floor {stat(get(f), 'T2_noise_floor', conv)[0]:.3f}",
+        add("T tetrahedra, literal reading (R_min = inradius; [1, 4] R_min; bin R_min/15)", "0.064 (N = 1600)", f,
+            ms(*stat(get(f), "T_literal", conv)) + f"; noise floor {stat(get(f), 'T_literal_noise_floor', conv)[0]:.3f}",
+            with_wall=False)
+        add("T tetrahedra, paper-comparable reading (R_min = least centroid distance = 2 × inradius; "
+            "[1, 4] R_min = [2, 8] inradii; bin R_min/15)", "0.064 (N = 1600)", f,
+            ms(*stat(get(f), "T_paper", conv)) + f"; noise floor {stat(get(f), 'T_paper_noise_floor', conv)[0]:.3f}",
             with_wall=False)
     for f in ("paper_tetrahedra", "paper_tetrahedra_400", "paper_tetrahedra_1600"):
         add("⟨Z_ff⟩ tetrahedra, variable cell", "≈ 1.2 (N ≳ 400)", f,
@@ -407,7 +436,8 @@ def comparison(data: dict) -> list[str]:
     for f, step in (("paper_cubes_shear_ramp", 0.005), ("paper_cubes_shear_ramp_400", 0.0025),
                     ("paper_cubes_shear_ramp_1600", 0.0025)):
         per = _shear_rows(get(f), step)
-        add(f"cube yield τ_xy/p (shear ramp, steps of {step}), per seed", "≈ 0.035 (N = 1600)", f,
+        add(f"cube yield τ_xy/p (shear ramp, steps of {step}; criterion: the first step with −Δε/Δτ > 10/G, "
+            "G the modulus of the path so far), per seed", "≈ 0.035 (N = 1600)", f,
             "; ".join(per) if per else "not run")
         rs = [f"seed {r['seed']}: {_num(r.get('residual_strain')):.2g}" for r in get(f) if done(r)]
         add("cube ε_xy left after the ramp back to τ = 0", "does not return (Fig. 6)", f,
@@ -459,7 +489,12 @@ NOTES = """## Notes
   pressures 1e-4, 1e-5, 1e-6 Y; φ close to linear in the mean depth over them, see the ladder
   figure).  The seed spread is several times the fit errors.  N = 100 gives 0.641 ± 0.018
   (1.5 standard errors above 0.627), N = 400 gives 0.633 ± 0.007 (4 seeds; 1.6 standard errors
-  above, 1 % high) — the paper's φ_J, reproduced within the seed spread.
+  above, 1 % high) — the paper's φ_J, reproduced within the seed spread.  These errors are
+  statistical only.  Criterion for the systematic error, fixed before the deep ladders were
+  run: half the spread of four fit forms over the same stages (the line in δ̄ quoted, the line
+  through the two lowest pressures, a quadratic in δ̄, φ_J + a·p^b), `jamming_density_systematic`;
+  and an independent reference, the overlap-free density of each state (docs/physics.md,
+  "Jamming density"), which bounds the hard-grain density from below and needs no extrapolation.
 * **φ_J and ⟨Z_ff⟩ against s.** 200-grain ladders (3 seeds): φ_J = 0.682 for the octahedron,
   0.707 and 0.703 for s = 0.25 and 0.5, then 0.76 and 0.75 for s = 0.75 and 1 — the paper's
   "marked increase near s ≈ 0.5" (Fig. 7b).  At p = 1e-4 Y and N = 400 (4 seeds), ⟨Z_ff⟩ is
@@ -470,20 +505,21 @@ NOTES = """## Notes
   the paper's cluster percolation for s > 0.5 (pictures below).  At N = 100 the s = 0.75
   packings all crystallized (a small-cell artefact, as the paper reports for 100 cubes) and are
   left out; one of the three s = 0.75 ladders at N = 200 did too.
-* **Translational order T — not reproducible from the paper's definition.**  The issue and the
-  paper's footnote integrate |g − 1| from r_min = R_min to 4 R_min, 2 R_min being the least
-  centroid distance; that is the analysis default.  But g ≈ 0 on [R_min, 2 R_min] (no two
-  tetrahedra come closer; see the g(r) figure), so that shell alone adds
-  (2R_min − R_min)/(4R_min − R_min) = 1/3: with this definition T ≥ 1/3 for any packing, and
-  granular gets ≈ 0.48 at every N against the paper's 0.064.  Integrating from 2 R_min
-  (`{"kind": "translational-order", "lower": 2}`) removes the empty shell but still gives ≈ 0.20
-  at N = 1600 — three times the paper's value, four times the counting-noise floor — because
-  the sharp face-to-face peak at 2 R_min (g ≈ 3.7) dominates so short a window; wider bins
-  lower it to ≈ 0.11.  Only a window twice as long, [2, 8] R_min, comes to the paper's magnitude
-  (0.05–0.085, by bin width; table below).  So T depends strongly on choices the paper does not
-  state (bins, and a window other than the one written), and its 0.064 is not reproduced; the
-  default stays as specified, `lower`, `upper` and `bins` are parameters, and for both
-  windows of the table T falls with N, as in the paper's Fig. 2b.
+* **Translational order T: two readings, the argument from the paper's text.**  Eq. (5)
+  integrates |g − 1| from r_min to r_max = 4 R_min; "2 R_min is the minimum distance between
+  the centroids of non-overlapping tetrahedra", and footnote 4 sets r_min = R_min.  Read
+  literally (the *literal* reading, the analysis default), R_min is the inradius; but then no
+  two centroids come closer than 2 R_min, g = 0 on [R_min, 2 R_min], and that empty shell alone
+  adds (2 − 1)/(4 − 1) = 1/3: T ≥ 1/3 for any packing, which the paper's 0.058–0.064 cannot
+  be.  The paper also says the fixed-cell RDF has extra "peaks in the range 1 ≲ r/R_min ≲ 2"
+  (Fig. 2a): under the literal reading that range is empty, so there R_min must be the least
+  centroid distance itself (2 × inradius), and [1, 2] R_min is the first coordination shell.
+  Under that *paper-comparable* reading (`{"kind": "translational-order", "reading": "paper"}`;
+  both are always reported, `T_literal` and `T_paper`) the window is [1, 4] R_min = [2, 8]
+  inradii and starts at contact.  The bin width the paper used is not stated: each reading
+  uses 60 bins on [0, 4 R_min] of its own R_min (width R_min/15), fixed before the data were
+  looked at; the counting-noise floor (the ideal-gas expectation of |g − 1| integrated the same
+  way) is reported beside each T, and the table below shows how T moves with the bin width.
 * **Cell shape.** Tetrahedra jammed in a fixed-shape (cubic) cell give ⟨Z_ff⟩ = 1.17 ± 0.06 at
   N = 400 against 1.23 ± 0.02 in the variable cell, and carry a residual shear stress
   τ_max/p = 0.022 (0.058 at N = 100): the fixed cell's shear stress falls with N and ⟨Z_ff⟩ is
@@ -499,32 +535,31 @@ NOTES = """## Notes
   optimizer path (the paper does not describe step caps) can plausibly account for the paper's
   lower S2; it is not resolved here.  ⟨Z_ff⟩ = 1.84 ± 0.10 at N = 1600 (paper ≈ 2).  At N = 100
   two of three seeds crystallized (left out), as the paper found for small cube systems.
-* **Yield under shear.**  The built-in detector flags the first step whose non-affine motion of
-  the grains per unit stress step exceeds 5× its median over the path (docs/physics.md); the
-  onset of contraction after dilation is reported beside it.  Elastic steps keep that ratio
-  within ±10 %; plastic events raise it 6–300×.
-  *Tetrahedra, Fig. 4.*  Jammed in the variable cell, one seed of 100 stays elastic over the
-  period Δτ/p = ±5e-3 (ε_xy back to 1e-8), the other makes one plastic slip at Δτ/p ≈ −3.5e-3
-  and keeps ε_xy ≈ 7e-4; G/p ≈ 2.3.  Jammed in the fixed-shape cell (τ_max/p = 0.04–0.07 left
-  by the cubic cell) and sheared from that jammed stress with the cell free, one seed yields at
-  the first step, Δτ/p = 7.7e-4 (the paper: ≈ 5e-4 — the first step of 16 per period is the
-  resolution), reorganizing by ε_xy ≈ −0.03, and is stiffer afterwards (G/p = 2.2, the paper's
-  regime II); the other stays elastic to 2e-3 with G/p = 1.5, below the variable cell's — the
-  paper's finding that fixed-cell packings are weaker and more compliant.
-  *Cubes, Fig. 6* (ramp up to τ/p = 0.05 in steps of 0.0025 and back).  1600 cubes (two seeds,
-  23 CPU-minutes each) follow the paper's account: mild dilation with constant ⟨Z_ff⟩ and S2
-  (a small precursor event at 0.0075 in both), then the largest rearrangement of the loading —
-  at τ/p = 0.0375 (seed 1; 102× the median step, ε_xy jumps from −0.0044 to −0.012) and 0.0225
-  (seed 3; 98×) — where the packing contracts (ε_v −5.7e-3 and −5.2e-3), gains face–face
-  contacts (⟨Z_ff⟩ 1.74 → 1.83 and 1.79 → 1.90) and nematic order (S2 0.28 → 0.30 and 0.26 →
-  0.30): the paper's yield at ≈ 0.035 (one realization shown), with a seed-to-seed spread of
-  0.015 here.  On unloading neither the strain (−0.009 and −0.002 left at τ = 0) nor S2
-  returns, as in Fig. 6.
-  400 cubes make their first
-  plastic events at τ/p = 0.01–0.03 and their largest at 0.0175–0.03 (three seeds): small cells
-  give way earlier and scatter more.  The 100-cube packings are strongly ordered and
-  slip at 0.005–0.05, or flow (stopped as "flowed").
+* **Yield under shear: one criterion, fixed in advance.**  A step yields when its compliance
+  −Δε/Δτ exceeds k/G, G the elastic modulus of the path so far (the median step modulus of the
+  steps before it) and k = 10 — above the worst elastic-step scatter seen (4.4×) times a
+  softening of 2× along the path; tested on constructed elastic and plastic paths
+  (docs/physics.md, "Shear paths and yield").  It is applied unchanged to every shear run
+  (recomputed from the stored stages by `granular.protocols.shear.shear_events`, also for files
+  written before it).  The non-affine events of the grains (the first above 5× its path median,
+  and the largest) and the onset of contraction are diagnostics reported after it, not yields.
+  The rows above that rest on runs of this sitting (section "Issue #14" below) use it; the
+  earlier account of the 1600-cube ramps — the built-in detector and the contraction onset both
+  at τ/p = 0.0075, the "largest rearrangement" at 0.0375 and 0.0225 matched to the paper's 0.035
+  after the fact — is superseded; those runs were not repeated here (23 CPU-minutes each).
 """
+
+
+def partial(root: Path) -> list[str]:
+    """The comparison rows and per-run tables of the sweep folders under ``root`` only (a
+    section for the rows a sitting reran; the full page needs every folder)."""
+    data = {name: load(root / name) for name in SWEEPS if (root / name / "summary.csv").is_file()}
+    rows = [ln for ln in comparison(data) if "| not run (`granular sweep" not in ln and "| not run |" not in ln]
+    out = [*rows, ""]
+    for name, r in data.items():
+        out += [f"#### `{name}` — {SWEEPS[name]}", "", f"`granular sweep {_spec_path(name)} --out {root / name} "
+                "--workers 2`", "", table(r), ""]
+    return out
 
 
 def main(argv):
@@ -549,4 +584,7 @@ def main(argv):
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    if sys.argv[1:2] == ["--partial"]:   # print the rows of the folders present (no page written)
+        print("\n".join(partial(Path(sys.argv[2]))))
+    else:
+        main(sys.argv[1:])
