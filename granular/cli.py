@@ -182,7 +182,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.set_defaults(func=cmd_run)
     an = sub.add_parser("analyze", help="run analyses on a saved run and store them in the file")
     an.add_argument("run", metavar="RUN.h5")
-    an.add_argument("names", nargs="*", help="analyses to run (default: those the spec lists)")
+    an.add_argument("names", nargs="*", help="analyses to run (default: those the spec lists and every "
+                    "cheap registered analysis that applies to the grains; costly ones only when named)")
     an.add_argument("--json", action="store_true", help="print the results as one JSON line")
     an.set_defaults(func=cmd_analyze)
     pl = sub.add_parser("plugins", help="list registered plugins by group")
