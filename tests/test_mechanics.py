@@ -350,6 +350,7 @@ def test_stiffness_zero_modes_one_contact():
     hs = hessian(st, pot, 1e-3, compare_steps=False)
     m = vibrational_modes(hs, min_contacts=1)
     assert m.n_contacts == 1 and m.stiffness_zero_modes == 8
+    assert 0 <= m.prestress_stabilized <= 8
     assert _directional_error(hs) < 1e-6
 
 
@@ -442,6 +443,11 @@ def test_analyze_names_mechanics(tmp_path):
     from granular.io.hdf5 import read_run
 
     assert set(read_run(out).get("analysis", {})) == {"contacts"}
+    from granular.mechanics.figures import mechanics_figure
+
+    with pytest.raises(ValueError, match="run.h5.*granular analyze"):      # nothing to draw yet
+        mechanics_figure(out, tmp_path / "x.png")
+    assert not (tmp_path / "x.png").exists()
     proc = run_cli("analyze", out, "hessian", "moduli", "modes", "constraints", check_rc=0)
     a = read_run(out)["analysis"]
     assert {"hessian", "moduli", "modes", "constraints", "contacts"} <= set(a)
@@ -455,3 +461,11 @@ def test_analyze_names_mechanics(tmp_path):
                    shape=tuple(a["hessian"]["shape"]))
     assert abs(H - H.T).max() < 1e-12 * abs(H).max()
     assert "moduli" in proc.stdout
+    # the figure (DOS, participation, softest mode) from the stored analyses
+    from granular.mechanics.figures import main as figure_main
+
+    png = tmp_path / "mech.png"
+    assert figure_main([str(out), "--out", str(png)]) == 0
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    disp = np.asarray(a["modes"]["mode_displacements"])
+    assert disp.shape[1:] == (16, 3) and np.abs(disp).max() > 0

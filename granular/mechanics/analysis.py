@@ -126,4 +126,18 @@ class ModesAnalysis(Analysis):
                               rank_tolerance=p.rank_tolerance, max_dofs=p.max_dofs)
         out = m.summary(bins=p.bins)
         out.update(vectors=m.vectors, dofs=m.dofs, grains=m.grains)
+        # the softest modes as Cartesian grain motions in the state's own frame (for figures)
+        prob = hs.problem
+        h = prob.unpack(hs.x)[3]
+        Rf = np.asarray(prob.frame_rotation, dtype=float)
+        k = m.vectors.shape[1]
+        disp = np.zeros((k, len(m.grains), 3))
+        off = 0
+        from .hessian import grain_dofs
+
+        dofs = grain_dofs(prob)
+        for a, g in enumerate(m.grains):
+            disp[:, a] = (Rf @ h @ m.vectors[off:off + 3]).T
+            off += len(dofs[g])
+        out["mode_displacements"] = disp
         return out

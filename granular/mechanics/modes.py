@@ -115,7 +115,8 @@ class Modes:
     stiffness_singular_values : ndarray
         Singular values of ``J``, descending.
     prestress_stabilized : int
-        Of the zero modes of ``S``, those with ``vᵀ H v > 0`` (stabilized by the pre-stress).
+        Of the zero modes of ``S`` (translations excluded), how many the Hessian makes stiff: the
+        eigenvalues of ``Nᵀ H N`` (``N`` their basis) above ``prestress_tolerance · max |H|``.
     rank_tolerance : float
     """
 
@@ -156,7 +157,8 @@ class Modes:
 
 
 def vibrational_modes(hess: Hessian, min_contacts: int | None = None, n_vectors: int = 6,
-                      rank_tolerance: float = 1e-8, max_dofs: int = 12000) -> Modes:
+                      rank_tolerance: float = 1e-8, max_dofs: int = 12000,
+                      prestress_tolerance: float = 1e-6) -> Modes:
     """Modes of the packing of ``hess`` (module docstring).
 
     Parameters
@@ -170,6 +172,9 @@ def vibrational_modes(hess: Hessian, min_contacts: int | None = None, n_vectors:
         Relative singular-value threshold of the rank of ``J``.
     max_dofs : int
         Refuse dense eigenproblems beyond this many variables (memory ~ 8·n² bytes ×3).
+    prestress_tolerance : float
+        A floppy mode is stabilized by the pre-stress when the Hessian's curvature on it exceeds
+        this × the largest Hessian entry (above the finite-difference error of the Hessian).
     """
     from scipy.linalg import eigh, svd
 
@@ -214,9 +219,14 @@ def vibrational_modes(hess: Hessian, min_contacts: int | None = None, n_vectors:
     rank = int(np.count_nonzero(sv > rank_tolerance * sv[0])) if len(sv) else 0
     null = Vt[rank:].T                                    # zero modes of S (translations included)
     n_zero = len(g) - rank - 3
-    curv = np.einsum("ik,ij,jk->k", null, H, null) if null.size else np.zeros(0)
+    # the Hessian on the zero modes of S: its eigenvalues, the three translations (|λ| least)
+    # dropped, are the pre-stress curvatures of the floppy modes
     hscale = float(np.abs(H).max()) if H.size else 1.0
-    stabilized = int(np.count_nonzero(curv > 1e-9 * hscale))
+    stabilized = 0
+    if null.shape[1] > 3:
+        curv = np.linalg.eigvalsh(null.T @ H @ null)
+        curv = curv[np.argsort(np.abs(curv))][3:]
+        stabilized = int(np.count_nonzero(curv > prestress_tolerance * hscale))
     kv = min(n_vectors, max(len(lam) - 3, 0))
     return Modes(lam, pr, vec[:, 3:3 + kv], g, alive, int(keep.sum()), int(n_zero), sv, stabilized,
                  float(rank_tolerance), 6 if prob.n_rot else 3)
