@@ -254,9 +254,10 @@ def test_files_a_mesh_refers_to_are_never_opened(tmp_path):
     obj = trimesh.creation.box().export(file_type="obj")
     os.mkfifo(tmp_path / "evil.mtl")
     (tmp_path / "cube.obj").write_text("mtllib evil.mtl\nusemtl x\n" + obj)
-    spec = write_json(tmp_path / "s.json", {"seed": 1, "grains": [{"shape": {"kind": "mesh", "path": "cube.obj"},
+    spec = write_json(tmp_path / "s.json", {"seed": 1, "grains": [{"shape": {"kind": "mesh",
+                                                                              "path": str(tmp_path / "cube.obj")},
                                                                     "count": 2}], "stress": {"pressure": 1e-3}})
-    proc = subprocess.run(granular_cmd("validate", spec), capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(granular_cmd("validate", spec), capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0, proc.stderr
 
 
@@ -327,7 +328,7 @@ BAD_TYPES = {
     "plugin float string": ({"grains": [{"shape": {"kind": "octahedral", "s": "0.5"}, "count": 4}]}, "s"),
     "plugin bool as int": ({"optimizer": {"kind": "lbfgs", "precondition": 1}}, "precondition"),
     "plugin bool as string": ({"optimizer": {"kind": "lbfgs", "precondition": "no"}}, "precondition"),
-    "matrix entry bool": ({"stress": {"pressure": 1e-3, "deviatoric": [[True, 0, 0], [0, 0, 0], [0, 0, 0]]}},
+    "matrix entry bool": ({"stress": {"pressure": 1e-3, "deviatoric": [[0, True, 0], [True, 0, 0], [0, 0, 0]]}},
                           "stress.deviatoric"),
 }
 
@@ -589,9 +590,11 @@ def _read_only(*cmd, timeout=600):
         pytest.skip("unshare is not available")
     home = Path(os.environ.get("TMPDIR", "/tmp")) / f"granular-rohome-{os.getpid()}"
     home.mkdir(exist_ok=True)
-    script = (f"mount --bind {ROOT} {ROOT} && mount -o remount,bind,ro {ROOT} && "
+    src = Path(granular.__file__).resolve().parents[1]  # the install granular is imported from
+    script = (f"mount --bind {src} {src} && mount -o remount,bind,ro {src} && "
+              f"mount --bind {ROOT} {ROOT} && mount -o remount,bind,ro {ROOT} && "
               f"mount --bind {home} {home} && mount -o remount,bind,ro {home} || exit 99; "
-              f'cd {ROOT} && HOME={home} XDG_CACHE_HOME={home}/.cache exec "$@"')
+              f'cd {home} && HOME={home} XDG_CACHE_HOME={home}/.cache exec "$@"')
     env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"}
     proc = subprocess.run(["unshare", "-m", "--propagation", "private", "sh", "-c", script, "sh", *cmd],
                           capture_output=True, text=True, timeout=timeout, env=env)
@@ -609,7 +612,7 @@ def test_numba_cache_unwritable_falls_back_to_no_cache():
 
 @pytest.mark.slow
 def test_numba_cache_unwritable_run(tmp_path):
-    proc = _read_only(*granular_cmd("run", "examples/spheres_small.json", "--json", "--quiet"))
+    proc = _read_only(*granular_cmd("run", ROOT / "examples" / "spheres_small.json", "--json", "--quiet"))
     assert proc.returncode == 0, proc.stderr[-2000:]
 
 

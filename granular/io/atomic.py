@@ -254,7 +254,7 @@ def refuse_same(out: str | Path, *inputs: tuple[str, str | Path | None], option:
 #: The lock file of ``NAME`` is ``.NAME.lock`` in the same folder.
 LOCK_SUFFIX = ".lock"
 
-_HELD: dict[str, int] = {}   # lock files this process holds → nesting depth
+_HELD: dict[tuple, int] = {}   # (lock file, thread) this process holds → nesting depth
 
 
 def lock_path(target: str | Path) -> Path:
@@ -293,7 +293,12 @@ def locked(target: str | Path, what: str = "file") -> Iterator[Path]:
         return
     path = Path(target)
     lock = lock_path(path)
-    key = os.path.join(os.path.realpath(lock.parent if str(lock.parent) else "."), lock.name)
+    import threading
+
+    # re-entrant per thread: another thread of this process opens its own descriptor, and
+    # flock refuses it as it refuses another process
+    key = (os.path.join(os.path.realpath(lock.parent if str(lock.parent) else "."), lock.name),
+           threading.get_ident())
     if key in _HELD:
         _HELD[key] += 1
         try:
@@ -309,6 +314,11 @@ def locked(target: str | Path, what: str = "file") -> Iterator[Path]:
             if exc.errno == errno.ELOOP:
                 raise UnsafeTargetError(errno.ELOOP, "is a symbolic link (a lock file granular "
                                         "uses); remove it", str(lock)) from None
+            if exc.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
+                # a folder this process cannot create files in: it cannot replace the target
+                # either (an atomic write needs a temporary there), so there is nothing to guard
+                yield path
+                return
             raise
         st = os.fstat(fd)
         if not stat.S_ISREG(st.st_mode):

@@ -250,12 +250,14 @@ def summary_table(spec, out, write: bool = True):
 
     Returns a pandas DataFrame if pandas is installed, else a list of dicts.
     """
-    _, points = load_sweep(spec)
+    sweep_spec, points = load_sweep(spec)
     out = Path(out)
     if write and not out.is_dir():
         from ..io.hdf5 import RunFileError
 
         raise RunFileError(f"{out}: no such folder")
+    if write:
+        _refuse_inputs_as_outputs(spec, sweep_spec, points, out)
     return _table(points, out, write)
 
 
