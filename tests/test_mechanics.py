@@ -242,9 +242,9 @@ def _stress_step(state, pot, p, tau0, dtau):
 
 
 def _check_stress_steps(state, pot, tol):
-    from granular.mechanics.moduli import _reference_stress, elastic_moduli
+    from granular.mechanics.moduli import reference_stress, elastic_moduli
 
-    p, tau0 = _reference_stress(state, pot, None, None, "jammed")
+    p, tau0 = reference_stress(state, pot, None, None, "jammed")
     m = elastic_moduli(state, pot)
     for a, b in ((0, 1), (1, 2), (0, 0)):
         dt = 1e-4 * p

@@ -33,12 +33,12 @@ class MechanicsParams(Parameters):
 def shared_hessian(data: AnalysisInput, params: MechanicsParams):
     """The Hessian of ``data`` for these parameters, computed once per analysis input."""
     from .hessian import hessian
-    from .moduli import _reference_stress
+    from .moduli import reference_stress
 
     key = (params.step, params.compare_steps, params.reference)
     cache = data.__dict__.setdefault("_mechanics_hessians", {})
     if key not in cache:
-        p, tau = _reference_stress(data.state, data.potential, data.pressure, data.deviatoric,
+        p, tau = reference_stress(data.state, data.potential, data.pressure, data.deviatoric,
                                    params.reference)
         cache[key] = hessian(data.state, data.potential, p, tau, step=params.step,
                              compare_steps=params.compare_steps)

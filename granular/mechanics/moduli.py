@@ -42,8 +42,8 @@ import numpy as np
 
 from .hessian import Hessian, grain_dofs, hessian
 
-__all__ = ["Moduli", "elastic_moduli", "voigt_to_tensor", "tensor_to_voigt", "rotate_voigt",
-           "prestress_matrix", "VOIGT"]
+__all__ = ["Moduli", "elastic_moduli", "reference_stress", "voigt_to_tensor", "tensor_to_voigt",
+           "rotate_voigt", "prestress_matrix", "VOIGT"]
 
 #: Voigt order of the index pairs.
 VOIGT = ((0, 0), (1, 1), (2, 2), (1, 2), (0, 2), (0, 1))
@@ -162,7 +162,7 @@ class Moduli:
         return out
 
 
-def _reference_stress(state, potential, pressure, deviatoric, reference):
+def reference_stress(state, potential, pressure, deviatoric, reference):
     """``(p, τ)`` to build the problem with: the spec's, or the state's own internal stress."""
     if reference == "spec":
         return float(pressure), (None if deviatoric is None else np.asarray(deviatoric, dtype=float))
@@ -210,7 +210,7 @@ def elastic_moduli(state=None, potential=None, pressure: float | None = None, de
     if hess is None:
         if state is None or potential is None:
             raise ValueError("give a Hessian, or a state and a potential")
-        p, tau = _reference_stress(state, potential, pressure, deviatoric, reference)
+        p, tau = reference_stress(state, potential, pressure, deviatoric, reference)
         kw = {} if step is None else {"step": step}
         hess = hessian(state, potential, p, tau, **kw)
     prob = hess.problem
