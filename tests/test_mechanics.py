@@ -301,6 +301,8 @@ def test_modes_spheres_split(spheres, sphere_hessian):
     assert m.eigenvalues[3] > 1e-4 * m.eigenvalues[-1] and s["negative_modes"] == 0
     assert np.all((m.participation > 0) & (m.participation <= 1 + 1e-12))
     assert s["stiffness_zero_modes"] == 0          # Z > 6: no floppy mode
+    with pytest.raises(ValueError, match="max_dofs"):
+        vibrational_modes(sphere_hessian, max_dofs=10)
     prob = sphere_hessian.problem
     n = st.n_grains
     cols = np.arange(3 * n)

@@ -106,7 +106,8 @@ class ModuliAnalysis(Analysis):
 class ModesParams(MechanicsParams):
     n_vectors: int = Field(6, ge=0, le=100, description="Softest modes to store (vectors).")
     bins: int = Field(40, ge=1, le=10000, description="Bins of the density of states.")
-    max_dofs: int = Field(12000, ge=1, description="Largest dense eigenproblem (variables).")
+    max_dofs: int = Field(6000, ge=1, description="Largest dense eigenproblem (variables; 6000 is 1000 "
+                          "polyhedra, ~1 GB and minutes).")
     rank_tolerance: float = Field(1e-8, gt=0, lt=1e-2, description="Relative singular-value threshold "
                                   "of the stiffness part's rank.")
 

@@ -157,7 +157,7 @@ class Modes:
 
 
 def vibrational_modes(hess: Hessian, min_contacts: int | None = None, n_vectors: int = 6,
-                      rank_tolerance: float = 1e-8, max_dofs: int = 12000,
+                      rank_tolerance: float = 1e-8, max_dofs: int = 6000,
                       prestress_tolerance: float = 1e-6) -> Modes:
     """Modes of the packing of ``hess`` (module docstring).
 
@@ -189,7 +189,9 @@ def vibrational_modes(hess: Hessian, min_contacts: int | None = None, n_vectors:
     dofs = grain_dofs(prob)
     g = np.concatenate([dofs[k] for k in alive]) if len(alive) else np.zeros(0, dtype=np.int64)
     if len(g) > max_dofs:
-        raise ValueError(f"{len(g)} variables exceed max_dofs = {max_dofs} (a dense eigenproblem)")
+        raise ValueError(f"modes: {len(g)} variables exceed max_dofs = {max_dofs} (a dense eigenproblem, "
+                         f"~{3 * 8 * len(g) ** 2 / 1e9:.1f} GB); raise it with "
+                         f"{{\"kind\": \"modes\", \"max_dofs\": {len(g)}}} in the spec's analyses")
     H = hess.matrix.tocsr()[g][:, g].toarray()
     M = mass_matrix(prob, hess.x, alive)
     lam, vec = eigh(H, M)
