@@ -7,6 +7,8 @@ numba configuration.
 """
 from __future__ import annotations
 
+import threading
+
 import numba
 
 #: numba's parallel range, for kernels compiled with ``jit(parallel=True)``.
@@ -95,20 +97,38 @@ def thread_count(requested: int | None = None) -> int | None:
     return int(requested)
 
 
-class threads:
-    """Context manager: numba's parallel kernels use ``n`` threads inside the block.
+_local = threading.local()
 
-    ``n`` is capped at ``numba.config.NUMBA_NUM_THREADS`` (the size of numba's
-    pool); ``None`` leaves the current setting.  The previous count is restored
-    on exit.  numba's setting is per calling thread, so the block affects
-    nothing outside it.  Results never depend on ``n``: every parallel kernel
-    writes per-item outputs and reduces them serially in item order.
+
+def active_threads() -> int:
+    """Threads granular's parallel kernels may use here: the innermost :class:`threads` block's
+    count, 1 outside any (library calls stay on the calling thread unless asked)."""
+    return getattr(_local, "n", 1)
+
+
+def all_threads() -> int:
+    """The size of numba's thread pool (``NUMBA_NUM_THREADS``: all cores unless the
+    environment says otherwise; sweep workers set it to 1)."""
+    return int(numba.config.NUMBA_NUM_THREADS)
+
+
+class threads:
+    """Context manager: granular's parallel kernels use ``n`` threads inside the block.
+
+    ``n`` is capped at :func:`all_threads`; ``None`` leaves the current setting.
+    The previous count is restored on exit.  The setting is per calling thread
+    (granular's own, and numba's), so the block affects nothing outside it.
+    Outside any block the kernels run on the calling thread alone and numba's
+    thread pool is never started; ``granular run`` wraps the run in
+    ``threads(--threads or $GRANULAR_THREADS or all cores)``.  Results never
+    depend on ``n``: every parallel kernel writes per-item outputs and reduces
+    them serially in item order.
 
     Examples
     --------
     >>> from granular._numba import threads
-    >>> with threads(1):
-    ...     pass  # evaluations here run on one thread
+    >>> with threads(2):
+    ...     pass  # evaluations here share the pair loop among two threads
     """
 
     def __init__(self, n: int | None = None):
@@ -117,13 +137,27 @@ class threads:
 
     def __enter__(self):
         if self.n is not None:
-            self._prev = numba.get_num_threads()
-            numba.set_num_threads(min(self.n, numba.config.NUMBA_NUM_THREADS))
+            n = min(self.n, all_threads())
+            self._prev = (getattr(_local, "n", None),
+                          (numba.get_num_threads(), numba.get_parallel_chunksize()) if n > 1 else None)
+            _local.n = n
+            if n > 1:
+                numba.set_num_threads(n)
+                # hand out the work items one at a time: a thread that a busy machine
+                # delays takes fewer of them, instead of holding up the others
+                numba.set_parallel_chunksize(1)
         return self
 
     def __exit__(self, *exc):
         if self._prev is not None:
-            numba.set_num_threads(self._prev)
+            prev_n, prev_numba = self._prev
+            if prev_n is None:
+                del _local.n
+            else:
+                _local.n = prev_n
+            if prev_numba is not None:
+                numba.set_num_threads(prev_numba[0])
+                numba.set_parallel_chunksize(prev_numba[1])
             self._prev = None
         return False
 

@@ -85,9 +85,9 @@ def cmd_run(args) -> int:
         if out is not None:
             refuse_same(out, *_spec_inputs(spec))
             check_writable(out)
-    from ._numba import quiet_thread_wait, thread_count, threads
+    from ._numba import all_threads, quiet_thread_wait, thread_count, threads
 
-    n_threads = thread_count(args.threads)
+    n_threads = thread_count(args.threads) or all_threads()
     sim = Simulation(spec)
     quiet_thread_wait()
     with threads(n_threads):

@@ -42,12 +42,14 @@ def test_pair_loop_identical_for_one_and_two_threads():
     args, _ = _scene()
     m = len(args[15])
     assert m > 4 * clip.PAIR_CHUNK          # the work really is split into several items
+    serial = clip.overlap_pair_loop(*args)
     with threads(1):
-        one = clip.overlap_pair_loop(*args)
+        one = clip.overlap_pair_loop_parallel(*args)
     with threads(2):
-        two = clip.overlap_pair_loop(*args)
-    assert one[4] > 100                      # contacts
-    assert _bytes(one) == _bytes(two)
+        two = clip.overlap_pair_loop_parallel(*args)
+    assert serial[4] > 100                   # contacts
+    assert _bytes(one) == _bytes(serial)
+    assert _bytes(two) == _bytes(serial)
 
 
 def test_pair_loop_matches_the_single_pair_kernel():
@@ -77,9 +79,14 @@ def test_pair_loop_matches_the_single_pair_kernel():
 
 
 @two_threads
-def test_run_identical_for_one_and_two_threads():
+def test_run_identical_for_one_and_two_threads(monkeypatch):
     """A whole jamming run of polyhedra: the final state is the same bytes on 1 and 2 threads."""
     from granular.simulation import Simulation
+
+    calls = []
+    parallel = clip.overlap_pair_loop_parallel
+    monkeypatch.setattr(clip, "PARALLEL_MIN_PAIRS", 0)       # this small scene in parallel too
+    monkeypatch.setattr(clip, "overlap_pair_loop_parallel", lambda *a: calls.append(1) or parallel(*a))
 
     spec = {"seed": 4, "grains": [{"shape": {"kind": "cube"}, "count": 40}],
             "stress": {"pressure": 1e-3}, "initial": {"kind": "random", "density": 0.2},
@@ -93,16 +100,32 @@ def test_run_identical_for_one_and_two_threads():
                        r.summary["iterations"], r.summary["evaluations"]))
         assert r.summary["iterations"] > 20
     assert states[0] == states[1]
+    assert len(calls) > 20                   # the 2-thread run went through the parallel loop
+
+
+def test_library_calls_stay_on_one_thread():
+    from granular._numba import active_threads
+
+    assert active_threads() == 1
+    with threads(2):
+        assert active_threads() == min(2, numba.config.NUMBA_NUM_THREADS)
+        with threads(1):
+            assert active_threads() == 1
+        assert active_threads() == min(2, numba.config.NUMBA_NUM_THREADS)
+    assert active_threads() == 1
 
 
 def test_threads_restores_the_previous_count():
     before = numba.get_num_threads()
-    with threads(1):
-        assert numba.get_num_threads() == 1
+    with threads(2):
+        assert numba.get_num_threads() == min(2, numba.config.NUMBA_NUM_THREADS)
     assert numba.get_num_threads() == before
     with threads(None):
         assert numba.get_num_threads() == before
     with threads(10 ** 6):                   # capped at numba's pool
+        assert numba.get_num_threads() == numba.config.NUMBA_NUM_THREADS
+        with threads(1):
+            pass
         assert numba.get_num_threads() == numba.config.NUMBA_NUM_THREADS
     assert numba.get_num_threads() == before
 

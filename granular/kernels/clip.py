@@ -634,32 +634,37 @@ def separating_test(rv, rn, offsets, a, nva, fa0, fa, ra, rina, b, nvb, fb0, fb,
     return nord
 
 
+@jit(inline=True)
+def _rotate_grain(g, voff, verts, foff, normals, species, orientations, rv, rn):
+    """Rotate grain ``g``'s vertices and normals to the lab frame (rows ``rv[g]``, ``rn[g]``)."""
+    s = species[g]
+    R = quat_to_matrix(orientations[g])
+    v0 = voff[s]
+    for v in range(voff[s + 1] - v0):
+        x = verts[v0 + v, 0]
+        y = verts[v0 + v, 1]
+        z = verts[v0 + v, 2]
+        rv[g, v, 0] = R[0, 0] * x + R[0, 1] * y + R[0, 2] * z
+        rv[g, v, 1] = R[1, 0] * x + R[1, 1] * y + R[1, 2] * z
+        rv[g, v, 2] = R[2, 0] * x + R[2, 1] * y + R[2, 2] * z
+    f0 = foff[s]
+    for f in range(foff[s + 1] - f0):
+        x = normals[f0 + f, 0]
+        y = normals[f0 + f, 1]
+        z = normals[f0 + f, 2]
+        rn[g, f, 0] = R[0, 0] * x + R[0, 1] * y + R[0, 2] * z
+        rn[g, f, 1] = R[1, 0] * x + R[1, 1] * y + R[1, 2] * z
+        rn[g, f, 2] = R[2, 0] * x + R[2, 1] * y + R[2, 2] * z
+
+
 @jit
 def rotate_species(voff, verts, foff, normals, species, orientations, rv, rn):
     """Rotate every grain's vertices and normals to the lab frame (about its centroid).
 
     ``rv`` (N, Vmax, 3) and ``rn`` (N, Fmax, 3) are written.
     """
-    n = species.shape[0]
-    for g in range(n):
-        s = species[g]
-        R = quat_to_matrix(orientations[g])
-        v0 = voff[s]
-        for v in range(voff[s + 1] - v0):
-            x = verts[v0 + v, 0]
-            y = verts[v0 + v, 1]
-            z = verts[v0 + v, 2]
-            rv[g, v, 0] = R[0, 0] * x + R[0, 1] * y + R[0, 2] * z
-            rv[g, v, 1] = R[1, 0] * x + R[1, 1] * y + R[1, 2] * z
-            rv[g, v, 2] = R[2, 0] * x + R[2, 1] * y + R[2, 2] * z
-        f0 = foff[s]
-        for f in range(foff[s + 1] - f0):
-            x = normals[f0 + f, 0]
-            y = normals[f0 + f, 1]
-            z = normals[f0 + f, 2]
-            rn[g, f, 0] = R[0, 0] * x + R[0, 1] * y + R[0, 2] * z
-            rn[g, f, 1] = R[1, 0] * x + R[1, 1] * y + R[1, 2] * z
-            rn[g, f, 2] = R[2, 0] * x + R[2, 1] * y + R[2, 2] * z
+    for g in range(species.shape[0]):
+        _rotate_grain(g, voff, verts, foff, normals, species, orientations, rv, rn)
 
 
 @jit
@@ -737,6 +742,10 @@ def pair_overlap(voff, verts, foff, normals, offsets, goff, gvmap, gnbr, gflab,
 #: ``[V, ∂V/∂t_B (3), ∂V/∂ω_A (3), ∂V/∂ω_B (3)]``.
 PAIR_RESULT_SIZE = 10
 
+#: Fewest candidate pairs for which the potential calls :func:`overlap_pair_loop_parallel`
+#: (below, waking the thread pool costs more than it saves).
+PARALLEL_MIN_PAIRS = 2048
+
 #: Pairs per work item of :func:`pair_clip_results` (fixed, so that the split of the
 #: work never depends on the thread count; each item allocates its own clip buffers).
 PAIR_CHUNK = 256
@@ -745,26 +754,83 @@ PAIR_CHUNK = 256
 @jit(parallel=True)
 def rotate_species_parallel(voff, verts, foff, normals, species, orientations, rv, rn):
     """:func:`rotate_species` with the grains shared among numba's threads (same numbers)."""
-    n = species.shape[0]
-    for g in prange(n):
-        s = species[g]
-        R = quat_to_matrix(orientations[g])
-        v0 = voff[s]
-        for v in range(voff[s + 1] - v0):
-            x = verts[v0 + v, 0]
-            y = verts[v0 + v, 1]
-            z = verts[v0 + v, 2]
-            rv[g, v, 0] = R[0, 0] * x + R[0, 1] * y + R[0, 2] * z
-            rv[g, v, 1] = R[1, 0] * x + R[1, 1] * y + R[1, 2] * z
-            rv[g, v, 2] = R[2, 0] * x + R[2, 1] * y + R[2, 2] * z
-        f0 = foff[s]
-        for f in range(foff[s + 1] - f0):
-            x = normals[f0 + f, 0]
-            y = normals[f0 + f, 1]
-            z = normals[f0 + f, 2]
-            rn[g, f, 0] = R[0, 0] * x + R[0, 1] * y + R[0, 2] * z
-            rn[g, f, 1] = R[1, 0] * x + R[1, 1] * y + R[1, 2] * z
-            rn[g, f, 2] = R[2, 0] * x + R[2, 1] * y + R[2, 2] * z
+    for g in prange(species.shape[0]):
+        _rotate_grain(g, voff, verts, foff, normals, species, orientations, rv, rn)
+
+
+@jit(inline=True)
+def _clip_range(k0, k1, cap, fmax, voff, foff, offsets, goff, gvmap, gnbr, gflab, sp_radius, species,
+                positions, cell, pair_i, pair_j, pair_shift, rv, rn, rin, res, status):
+    """Narrow phase of pairs ``k0 … k1 − 1`` into ``res``/``status`` (own work buffers)."""
+    pos = np.empty((cap, 3))
+    nbr = np.empty((cap, 3), dtype=np.int64)
+    flab = np.empty((cap, 3), dtype=np.int64)
+    sd = np.empty(cap)
+    idx = np.empty((cap, 3), dtype=np.int64)
+    pdb = np.empty(fmax)
+    key = np.empty(fmax)
+    order = np.empty(fmax, dtype=np.int64)
+    out = np.empty(RESULT_SIZE)
+    for k in range(k0, k1):
+        status[k] = 0
+        i = pair_i[k]
+        j = pair_j[k]
+        si = species[i]
+        sj = species[j]
+        n0 = pair_shift[k, 0]
+        n1 = pair_shift[k, 1]
+        n2 = pair_shift[k, 2]
+        dx = positions[j, 0] - positions[i, 0] + (cell[0, 0] * n0 + cell[0, 1] * n1 + cell[0, 2] * n2)
+        dy = positions[j, 1] - positions[i, 1] + (cell[1, 0] * n0 + cell[1, 1] * n1 + cell[1, 2] * n2)
+        dz = positions[j, 2] - positions[i, 2] + (cell[2, 0] * n0 + cell[2, 1] * n1 + cell[2, 2] * n2)
+        rr = sp_radius[si] + sp_radius[sj]
+        d2 = dx * dx + dy * dy + dz * dz
+        if d2 >= rr * rr:
+            continue
+        # Cheapest separating axis first: the centroid line.  If the supports of A along
+        # u = d/|d| and of B along -u do not reach each other, the pair is separated (any
+        # axis is a valid separating axis; strict "<" keeps touching pairs).  Rejects about
+        # half of the pairs whose bounding spheres overlap, at one dot product per vertex.
+        if d2 > 0.0:
+            inv = 1.0 / np.sqrt(d2)
+            ux = dx * inv
+            uy = dy * inv
+            uz = dz * inv
+            ha = -np.inf
+            for v in range(voff[si + 1] - voff[si]):
+                t = rv[i, v, 0] * ux + rv[i, v, 1] * uy + rv[i, v, 2] * uz
+                if t > ha:
+                    ha = t
+            hb = -np.inf
+            for v in range(voff[sj + 1] - voff[sj]):
+                t = -(rv[j, v, 0] * ux + rv[j, v, 1] * uy + rv[j, v, 2] * uz)
+                if t > hb:
+                    hb = t
+            if ha + hb < d2 * inv:
+                continue
+        nord = separating_test(rv, rn, offsets,
+                               i, voff[si + 1] - voff[si], foff[si], foff[si + 1] - foff[si],
+                               sp_radius[si], rin[si],
+                               j, voff[sj + 1] - voff[sj], foff[sj], foff[sj + 1] - foff[sj],
+                               sp_radius[sj], rin[sj],
+                               dx, dy, dz, pdb, key, order)
+        if nord < 0:
+            continue
+        st = clip_reduce(rv, i, voff[si + 1] - voff[si], gvmap, gnbr, gflab, goff[si],
+                         goff[si + 1] - goff[si], rn, j, pdb, order, nord,
+                         dx, dy, dz, pos, nbr, flab, sd, idx, out)
+        if st != 0:
+            status[k] = 2
+            continue
+        if not out[0] > 0.0:
+            continue
+        status[k] = 1
+        res[k, 0] = out[0]
+        res[k, 1] = out[1]
+        res[k, 2] = out[2]
+        res[k, 3] = out[3]
+        for q in range(6):
+            res[k, 4 + q] = out[7 + q]
 
 
 @jit(parallel=True)
@@ -801,77 +867,20 @@ def pair_clip_results(voff, foff, offsets, goff, gvmap, gnbr, gflab, sp_radius, 
     cap = 4 * (gmax + 4 * fmax) + 64
     nchunk = (m + PAIR_CHUNK - 1) // PAIR_CHUNK
     for c in prange(nchunk):
-        pos = np.empty((cap, 3))
-        nbr = np.empty((cap, 3), dtype=np.int64)
-        flab = np.empty((cap, 3), dtype=np.int64)
-        sd = np.empty(cap)
-        idx = np.empty((cap, 3), dtype=np.int64)
-        pdb = np.empty(fmax)
-        key = np.empty(fmax)
-        order = np.empty(fmax, dtype=np.int64)
-        out = np.empty(RESULT_SIZE)
-        k0 = c * PAIR_CHUNK
-        k1 = min(m, k0 + PAIR_CHUNK)
-        for k in range(k0, k1):
-            status[k] = 0
-            i = pair_i[k]
-            j = pair_j[k]
-            si = species[i]
-            sj = species[j]
-            n0 = pair_shift[k, 0]
-            n1 = pair_shift[k, 1]
-            n2 = pair_shift[k, 2]
-            dx = positions[j, 0] - positions[i, 0] + (cell[0, 0] * n0 + cell[0, 1] * n1 + cell[0, 2] * n2)
-            dy = positions[j, 1] - positions[i, 1] + (cell[1, 0] * n0 + cell[1, 1] * n1 + cell[1, 2] * n2)
-            dz = positions[j, 2] - positions[i, 2] + (cell[2, 0] * n0 + cell[2, 1] * n1 + cell[2, 2] * n2)
-            rr = sp_radius[si] + sp_radius[sj]
-            d2 = dx * dx + dy * dy + dz * dz
-            if d2 >= rr * rr:
-                continue
-            # Cheapest separating axis first: the centroid line.  If the supports of A along
-            # u = d/|d| and of B along -u do not reach each other, the pair is separated (any
-            # axis is a valid separating axis; strict "<" keeps touching pairs).  Rejects about
-            # half of the pairs whose bounding spheres overlap, at one dot product per vertex.
-            if d2 > 0.0:
-                inv = 1.0 / np.sqrt(d2)
-                ux = dx * inv
-                uy = dy * inv
-                uz = dz * inv
-                ha = -np.inf
-                for v in range(voff[si + 1] - voff[si]):
-                    t = rv[i, v, 0] * ux + rv[i, v, 1] * uy + rv[i, v, 2] * uz
-                    if t > ha:
-                        ha = t
-                hb = -np.inf
-                for v in range(voff[sj + 1] - voff[sj]):
-                    t = -(rv[j, v, 0] * ux + rv[j, v, 1] * uy + rv[j, v, 2] * uz)
-                    if t > hb:
-                        hb = t
-                if ha + hb < d2 * inv:
-                    continue
-            nord = separating_test(rv, rn, offsets,
-                                   i, voff[si + 1] - voff[si], foff[si], foff[si + 1] - foff[si],
-                                   sp_radius[si], rin[si],
-                                   j, voff[sj + 1] - voff[sj], foff[sj], foff[sj + 1] - foff[sj],
-                                   sp_radius[sj], rin[sj],
-                                   dx, dy, dz, pdb, key, order)
-            if nord < 0:
-                continue
-            st = clip_reduce(rv, i, voff[si + 1] - voff[si], gvmap, gnbr, gflab, goff[si],
-                             goff[si + 1] - goff[si], rn, j, pdb, order, nord,
-                             dx, dy, dz, pos, nbr, flab, sd, idx, out)
-            if st != 0:
-                status[k] = 2
-                continue
-            if not out[0] > 0.0:
-                continue
-            status[k] = 1
-            res[k, 0] = out[0]
-            res[k, 1] = out[1]
-            res[k, 2] = out[2]
-            res[k, 3] = out[3]
-            for q in range(6):
-                res[k, 4 + q] = out[7 + q]
+        _clip_range(c * PAIR_CHUNK, min(m, (c + 1) * PAIR_CHUNK), cap, fmax, voff, foff, offsets, goff,
+                    gvmap, gnbr, gflab, sp_radius, species, positions, cell, pair_i, pair_j, pair_shift,
+                    rv, rn, rin, res, status)
+
+
+@jit
+def pair_clip_results_serial(voff, foff, offsets, goff, gvmap, gnbr, gflab, sp_radius, species, positions,
+                             cell, pair_i, pair_j, pair_shift, rv, rn, rin, res, status):
+    """:func:`pair_clip_results` on the calling thread only (the same numbers; no thread pool)."""
+    fmax = _species_max(foff)
+    gmax = _species_max(goff)
+    cap = 4 * (gmax + 4 * fmax) + 64
+    _clip_range(0, pair_i.shape[0], cap, fmax, voff, foff, offsets, goff, gvmap, gnbr, gflab, sp_radius,
+                species, positions, cell, pair_i, pair_j, pair_shift, rv, rn, rin, res, status)
 
 
 @jit
@@ -927,19 +936,47 @@ def overlap_pair_loop(voff, verts, foff, normals, offsets, goff, gvmap, gnbr, gf
     """
     n = positions.shape[0]
     m = pair_i.shape[0]
-    vmax = _species_max(voff)
-    fmax = _species_max(foff)
-    rv = np.empty((n, vmax, 3))
-    rn = np.empty((n, fmax, 3))
+    rv = np.empty((n, _species_max(voff), 3))
+    rn = np.empty((n, _species_max(foff), 3))
+    rotate_species(voff, verts, foff, normals, species, orientations, rv, rn)
+    res = np.empty((m, PAIR_RESULT_SIZE))
+    status = np.empty(m, dtype=np.int8)
+    pair_clip_results_serial(voff, foff, offsets, goff, gvmap, gnbr, gflab, sp_radius, species, positions,
+                             cell, pair_i, pair_j, pair_shift, rv, rn, species_inradius(foff, offsets),
+                             res, status)
+    return _accumulate(sp_volume, species, positions, cell, pair_i, pair_j, pair_shift, modulus,
+                       res, status)
+
+
+@jit
+def overlap_pair_loop_parallel(voff, verts, foff, normals, offsets, goff, gvmap, gnbr, gflab,
+                               sp_volume, sp_radius, species, positions, orientations, cell,
+                               pair_i, pair_j, pair_shift, modulus):
+    """:func:`overlap_pair_loop` with the rotations and the narrow phase shared among numba's threads.
+
+    The per-pair results are computed in parallel (:func:`pair_clip_results`) and
+    then accumulated serially in pair order, so the returned numbers are those of
+    :func:`overlap_pair_loop`, bit for bit, for any thread count.
+    """
+    n = positions.shape[0]
+    m = pair_i.shape[0]
+    rv = np.empty((n, _species_max(voff), 3))
+    rn = np.empty((n, _species_max(foff), 3))
     rotate_species_parallel(voff, verts, foff, normals, species, orientations, rv, rn)
-    rin = species_inradius(foff, offsets)
-    # per-pair clip results, in parallel over chunks of pairs (disjoint outputs) ...
     res = np.empty((m, PAIR_RESULT_SIZE))
     status = np.empty(m, dtype=np.int8)
     pair_clip_results(voff, foff, offsets, goff, gvmap, gnbr, gflab, sp_radius, species, positions,
-                      cell, pair_i, pair_j, pair_shift, rv, rn, rin, res, status)
+                      cell, pair_i, pair_j, pair_shift, rv, rn, species_inradius(foff, offsets), res, status)
+    return _accumulate(sp_volume, species, positions, cell, pair_i, pair_j, pair_shift, modulus,
+                       res, status)
 
-    # ... then accumulated serially in pair order: the sums do not depend on the thread count
+
+@jit(inline=True)
+def _accumulate(sp_volume, species, positions, cell, pair_i, pair_j, pair_shift, modulus, res, status):
+    """Energy, forces, torques, virial and stiffness from the per-pair results, in pair order."""
+    n = positions.shape[0]
+    m = pair_i.shape[0]
+    # serial, in pair order: the sums do not depend on the thread count
     forces = np.zeros((n, 3))
     torques = np.zeros((n, 3))
     virial = np.zeros((3, 3))

@@ -44,7 +44,8 @@ class BoundOverlapVolume(BoundPotential):
         return {"tables": tables, "volumes": volumes, "radii": radii}
 
     def _run(self, positions, orientations, cell, pair_i, pair_j, pair_shift):
-        from ..kernels.clip import overlap_pair_loop
+        from .._numba import active_threads
+        from ..kernels.clip import PARALLEL_MIN_PAIRS, overlap_pair_loop, overlap_pair_loop_parallel
 
         n = self.species.shape[0]
         positions = np.ascontiguousarray(positions, dtype=np.float64)
@@ -55,12 +56,15 @@ class BoundOverlapVolume(BoundPotential):
         orientations = np.ascontiguousarray(orientations, dtype=np.float64)
         if orientations.shape != (n, 4):
             raise ValueError(f"orientations must have shape ({n}, 4), got {orientations.shape}")
-        out = overlap_pair_loop(*self.tables, self.volumes, self.radii, self.species,
-                                positions, orientations, np.ascontiguousarray(cell, dtype=np.float64),
-                                np.ascontiguousarray(pair_i, dtype=np.int64),
-                                np.ascontiguousarray(pair_j, dtype=np.int64),
-                                np.ascontiguousarray(pair_shift, dtype=np.float64),
-                                float(self.potential.params.modulus))
+        # the same numbers either way; the thread pool only where there is work to share
+        parallel = active_threads() > 1 and len(pair_i) >= PARALLEL_MIN_PAIRS
+        loop = overlap_pair_loop_parallel if parallel else overlap_pair_loop
+        out = loop(*self.tables, self.volumes, self.radii, self.species,
+                   positions, orientations, np.ascontiguousarray(cell, dtype=np.float64),
+                   np.ascontiguousarray(pair_i, dtype=np.int64),
+                   np.ascontiguousarray(pair_j, dtype=np.int64),
+                   np.ascontiguousarray(pair_shift, dtype=np.float64),
+                   float(self.potential.params.modulus))
         if out[8] != 0:
             raise RuntimeError(f"clip work buffers overflowed for {out[8]} pairs (please report)")
         return out
