@@ -371,7 +371,8 @@ def test_pressure_ladder_extrapolates_a_linear_law():
     assert len(stages) == 6 and all(b < a for a, b in zip(pressures, pressures[1:]))
     phi_j, slope = 0.64, 3.0
     results = [{"converged": True, "mean_contact_depth": 0.01 * s.pressure / 1e-3,
-                "density": phi_j + slope * 0.01 * s.pressure / 1e-3} for s in stages]
+                "density": phi_j + slope * 0.01 * s.pressure / 1e-3, "pressure_ext": s.pressure}
+               for s in stages]
     out = proto.summarize(results)
     assert out["jamming_density"] == pytest.approx(phi_j, rel=1e-12)
     assert out["fit_slope"] == pytest.approx(slope, rel=1e-9)
