@@ -162,9 +162,11 @@ def _parse(v):
 MAX_RUN_FILE_BYTES = 1 << 40
 
 
-def open_run(path: str | Path):
+def open_run(path: str | Path, check: bool = True):
     """Open a run file for reading, with clear errors for missing, non-regular (a folder,
-    FIFO or device), truncated, foreign or damaged files (:func:`check_run`)."""
+    FIFO or device), truncated, foreign or (with ``check``) damaged files (:func:`check_run`;
+    without it only the format and the three state datasets are required: for readers of
+    the root attributes alone, such as a sweep's status of its files)."""
     import h5py
 
     from .inputs import InputFileError, check_input
@@ -173,7 +175,7 @@ def open_run(path: str | Path):
     try:
         check_input(path, "", MAX_RUN_FILE_BYTES)
     except InputFileError as exc:
-        raise RunFileError(str(exc).replace("cannot read: no such file", "no such file")) from None
+        raise RunFileError(str(exc).replace("cannot read: does not exist", "no such file")) from None
     try:
         f = h5py.File(path, "r")
     except OSError as exc:
@@ -183,7 +185,12 @@ def open_run(path: str | Path):
     try:
         if f.attrs.get("format") != FORMAT:
             raise RunFileError(f"{path}: not a granular run file (no format='{FORMAT}' attribute)")
-        check_run(f, path)
+        if check:
+            check_run(f, path)
+        else:
+            for req in ("state/cell", "state/fractional", "state/species"):
+                if req not in f:
+                    raise RunFileError(f"{path}: granular run file lacks /{req}")
     except BaseException:
         f.close()
         raise

@@ -74,14 +74,14 @@ def check_input(path: str | Path, what: str = "", limit: int = MAX_INPUT_BYTES) 
     Raises
     ------
     InputFileError
-        Missing ("cannot read: no such file"), a folder, FIFO, device or socket ("is a FIFO ..."),
+        Missing ("cannot read: does not exist"), a folder, FIFO, device or socket ("is a FIFO ..."),
         larger than ``limit``, or not readable; the message names the file.
     """
     path = Path(path)
     try:
         st = os.stat(path)
     except FileNotFoundError:
-        raise _refuse(path, what, "cannot read: no such file", errno.ENOENT) from None
+        raise _refuse(path, what, "cannot read: does not exist", errno.ENOENT) from None
     except OSError as exc:
         raise _refuse(path, what, f"cannot be read: {exc.strerror}", exc.errno or errno.EIO) from None
     if not stat.S_ISREG(st.st_mode):

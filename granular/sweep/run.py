@@ -66,7 +66,7 @@ def point_status(path: str | Path, spec=None) -> str:
     if not path.exists():
         return "failed" if _error_file(path).exists() else "missing"
     try:
-        with open_run(path) as f:
+        with open_run(path, check=False) as f:  # the root attributes are what is read here
             complete = bool(f.attrs.get("complete", False))
             converged = bool(f.attrs.get("converged", False))
             has_ck = "checkpoint" in f
