@@ -306,7 +306,13 @@ def test_cli_export_render_on_a_real_run(tmp_path, capsys):
     if _has("matplotlib"):
         assert main(["render", str(run), "--out", str(tmp_path / "t.png"), "--dpi", "50"]) == 0
         assert (tmp_path / "t.png").read_bytes()[:4] == b"\x89PNG"
-        assert main(["render", str(run), "--out", str(tmp_path / "c.png"), "--color", "cluster"]) == 2
+        # the face-contacts analysis the colour needs is computed and stored (issue 16)
+        assert main(["render", str(run), "--out", str(tmp_path / "c.png"), "--color", "cluster"]) == 0
+        import h5py
+
+        with h5py.File(run, "r") as f:
+            assert "analysis/face-contacts/cluster_label" in f
+        assert main(["render", str(run), "--out", str(tmp_path / "d.png"), "--color", "no-such-data"]) == 2
 
 
 def _has(mod):
