@@ -48,6 +48,7 @@ nav:
   - Tutorial: tutorial.md
   - The run spec: spec.md
   - Physics: physics.md
+  - Mechanics of jammed packings: mechanics.md
   - Write your own shape or plugin: plugins.md
   - HDF5 run file: hdf5.md
   - Export and rendering: export.md
