@@ -199,7 +199,7 @@ def test_failing_analysis_keeps_the_run(tmp_path, capsys, boom):
     for analyses in ([{"kind": boom}], [{"kind": "contacts"}, {"kind": boom}]):
         out = tmp_path / f"r{len(analyses)}.h5"
         spec = write_json(tmp_path / f"s{len(analyses)}.json", spheres(analyses=analyses,
-                                                                        output={"checkpoint_interval_s": 1e-9}))
+                                                                        output={"checkpoint_interval_s": 0.2}))
         rc, _, err = cli(capsys, "run", spec, "--out", out, "--quiet")
         assert rc == 2 and f"analysis {boom} failed" in err and "degenerate range" in err, err
         assert f"stored in {out}" in err
