@@ -118,6 +118,19 @@ def test_sigma_int_unbalanced_after_the_rebasings_stops_with_a_clear_message(mon
     assert "σ_int ≠ σ_ext" in msg and "cannot carry shear" in msg and "jam first" in msg, msg
 
 
+def test_a_run_without_deviatoric_stress_is_not_rebased(monkeypatch):
+    """τ = 0 is exact in the reference-cell form: one problem per stage, as before."""
+    from granular.simulation import Simulation
+
+    built = []
+    orig = Simulation.problem
+    monkeypatch.setattr(Simulation, "problem", lambda self, *a, **k: built.append(1) or orig(self, *a, **k))
+    spec = RunSpec.from_data(sphere_spec(8, 8, seed=3, pressure=1e-2, protocol={
+        "kind": "pressure-ladder", "factor": 0.5, "steps": 2, "fit_points": 3}))
+    r = granular.run(spec)
+    assert len(r.stages) == 3 and len(built) == 3
+
+
 def test_shear_steps_reach_the_cauchy_stress():
     """Each shear step ends at σ_int = σ_ext within the tolerance (before the re-basing the
     reference-cell form left O(strain step × τ), 1e-7 p here, at a tolerance of 1e-8)."""
