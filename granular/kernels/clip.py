@@ -634,37 +634,32 @@ def separating_test(rv, rn, offsets, a, nva, fa0, fa, ra, rina, b, nvb, fb0, fb,
     return nord
 
 
-@jit(inline=True)
-def _rotate_grain(g, voff, verts, foff, normals, species, orientations, rv, rn):
-    """Rotate grain ``g``'s vertices and normals to the lab frame (rows ``rv[g]``, ``rn[g]``)."""
-    s = species[g]
-    R = quat_to_matrix(orientations[g])
-    v0 = voff[s]
-    for v in range(voff[s + 1] - v0):
-        x = verts[v0 + v, 0]
-        y = verts[v0 + v, 1]
-        z = verts[v0 + v, 2]
-        rv[g, v, 0] = R[0, 0] * x + R[0, 1] * y + R[0, 2] * z
-        rv[g, v, 1] = R[1, 0] * x + R[1, 1] * y + R[1, 2] * z
-        rv[g, v, 2] = R[2, 0] * x + R[2, 1] * y + R[2, 2] * z
-    f0 = foff[s]
-    for f in range(foff[s + 1] - f0):
-        x = normals[f0 + f, 0]
-        y = normals[f0 + f, 1]
-        z = normals[f0 + f, 2]
-        rn[g, f, 0] = R[0, 0] * x + R[0, 1] * y + R[0, 2] * z
-        rn[g, f, 1] = R[1, 0] * x + R[1, 1] * y + R[1, 2] * z
-        rn[g, f, 2] = R[2, 0] * x + R[2, 1] * y + R[2, 2] * z
-
-
 @jit
 def rotate_species(voff, verts, foff, normals, species, orientations, rv, rn):
     """Rotate every grain's vertices and normals to the lab frame (about its centroid).
 
     ``rv`` (N, Vmax, 3) and ``rn`` (N, Fmax, 3) are written.
     """
-    for g in range(species.shape[0]):
-        _rotate_grain(g, voff, verts, foff, normals, species, orientations, rv, rn)
+    n = species.shape[0]
+    for g in range(n):
+        s = species[g]
+        R = quat_to_matrix(orientations[g])
+        v0 = voff[s]
+        for v in range(voff[s + 1] - v0):
+            x = verts[v0 + v, 0]
+            y = verts[v0 + v, 1]
+            z = verts[v0 + v, 2]
+            rv[g, v, 0] = R[0, 0] * x + R[0, 1] * y + R[0, 2] * z
+            rv[g, v, 1] = R[1, 0] * x + R[1, 1] * y + R[1, 2] * z
+            rv[g, v, 2] = R[2, 0] * x + R[2, 1] * y + R[2, 2] * z
+        f0 = foff[s]
+        for f in range(foff[s + 1] - f0):
+            x = normals[f0 + f, 0]
+            y = normals[f0 + f, 1]
+            z = normals[f0 + f, 2]
+            rn[g, f, 0] = R[0, 0] * x + R[0, 1] * y + R[0, 2] * z
+            rn[g, f, 1] = R[1, 0] * x + R[1, 1] * y + R[1, 2] * z
+            rn[g, f, 2] = R[2, 0] * x + R[2, 1] * y + R[2, 2] * z
 
 
 @jit
@@ -754,8 +749,26 @@ PAIR_CHUNK = 256
 @jit(parallel=True)
 def rotate_species_parallel(voff, verts, foff, normals, species, orientations, rv, rn):
     """:func:`rotate_species` with the grains shared among numba's threads (same numbers)."""
-    for g in prange(species.shape[0]):
-        _rotate_grain(g, voff, verts, foff, normals, species, orientations, rv, rn)
+    n = species.shape[0]
+    for g in prange(n):
+        s = species[g]
+        R = quat_to_matrix(orientations[g])
+        v0 = voff[s]
+        for v in range(voff[s + 1] - v0):
+            x = verts[v0 + v, 0]
+            y = verts[v0 + v, 1]
+            z = verts[v0 + v, 2]
+            rv[g, v, 0] = R[0, 0] * x + R[0, 1] * y + R[0, 2] * z
+            rv[g, v, 1] = R[1, 0] * x + R[1, 1] * y + R[1, 2] * z
+            rv[g, v, 2] = R[2, 0] * x + R[2, 1] * y + R[2, 2] * z
+        f0 = foff[s]
+        for f in range(foff[s + 1] - f0):
+            x = normals[f0 + f, 0]
+            y = normals[f0 + f, 1]
+            z = normals[f0 + f, 2]
+            rn[g, f, 0] = R[0, 0] * x + R[0, 1] * y + R[0, 2] * z
+            rn[g, f, 1] = R[1, 0] * x + R[1, 1] * y + R[1, 2] * z
+            rn[g, f, 2] = R[2, 0] * x + R[2, 1] * y + R[2, 2] * z
 
 
 @jit(inline=True)
@@ -873,17 +886,6 @@ def pair_clip_results(voff, foff, offsets, goff, gvmap, gnbr, gflab, sp_radius, 
 
 
 @jit
-def pair_clip_results_serial(voff, foff, offsets, goff, gvmap, gnbr, gflab, sp_radius, species, positions,
-                             cell, pair_i, pair_j, pair_shift, rv, rn, rin, res, status):
-    """:func:`pair_clip_results` on the calling thread only (the same numbers; no thread pool)."""
-    fmax = _species_max(foff)
-    gmax = _species_max(goff)
-    cap = 4 * (gmax + 4 * fmax) + 64
-    _clip_range(0, pair_i.shape[0], cap, fmax, voff, foff, offsets, goff, gvmap, gnbr, gflab, sp_radius,
-                species, positions, cell, pair_i, pair_j, pair_shift, rv, rn, rin, res, status)
-
-
-@jit
 def overlap_pair_loop(voff, verts, foff, normals, offsets, goff, gvmap, gnbr, gflab,
                       sp_volume, sp_radius, species, positions, orientations, cell,
                       pair_i, pair_j, pair_shift, modulus):
@@ -936,16 +938,110 @@ def overlap_pair_loop(voff, verts, foff, normals, offsets, goff, gvmap, gnbr, gf
     """
     n = positions.shape[0]
     m = pair_i.shape[0]
-    rv = np.empty((n, _species_max(voff), 3))
-    rn = np.empty((n, _species_max(foff), 3))
+    vmax = _species_max(voff)
+    fmax = _species_max(foff)
+    gmax = _species_max(goff)
+    rv = np.empty((n, vmax, 3))
+    rn = np.empty((n, fmax, 3))
     rotate_species(voff, verts, foff, normals, species, orientations, rv, rn)
-    res = np.empty((m, PAIR_RESULT_SIZE))
-    status = np.empty(m, dtype=np.int8)
-    pair_clip_results_serial(voff, foff, offsets, goff, gvmap, gnbr, gflab, sp_radius, species, positions,
-                             cell, pair_i, pair_j, pair_shift, rv, rn, species_inradius(foff, offsets),
-                             res, status)
-    return _accumulate(sp_volume, species, positions, cell, pair_i, pair_j, pair_shift, modulus,
-                       res, status)
+    rin = species_inradius(foff, offsets)
+    cap = 4 * (gmax + 4 * fmax) + 64
+    pos = np.empty((cap, 3))
+    nbr = np.empty((cap, 3), dtype=np.int64)
+    flab = np.empty((cap, 3), dtype=np.int64)
+    sd = np.empty(cap)
+    idx = np.empty((cap, 3), dtype=np.int64)
+    pdb = np.empty(fmax)
+    key = np.empty(fmax)
+    order = np.empty(fmax, dtype=np.int64)
+    res = np.zeros(RESULT_SIZE)
+
+    forces = np.zeros((n, 3))
+    torques = np.zeros((n, 3))
+    virial = np.zeros((3, 3))
+    pair_volume = np.zeros(m)
+    pair_force = np.zeros((m, 3))
+    stiffness = np.zeros(n)
+    energy = 0.0
+    ncont = 0
+    fsum = 0.0
+    bulk = 0.0
+    nover = 0
+    for k in range(m):
+        i = pair_i[k]
+        j = pair_j[k]
+        si = species[i]
+        sj = species[j]
+        n0 = pair_shift[k, 0]
+        n1 = pair_shift[k, 1]
+        n2 = pair_shift[k, 2]
+        dx = positions[j, 0] - positions[i, 0] + (cell[0, 0] * n0 + cell[0, 1] * n1 + cell[0, 2] * n2)
+        dy = positions[j, 1] - positions[i, 1] + (cell[1, 0] * n0 + cell[1, 1] * n1 + cell[1, 2] * n2)
+        dz = positions[j, 2] - positions[i, 2] + (cell[2, 0] * n0 + cell[2, 1] * n1 + cell[2, 2] * n2)
+        rr = sp_radius[si] + sp_radius[sj]
+        d2 = dx * dx + dy * dy + dz * dz
+        if d2 >= rr * rr:
+            continue
+        # Cheapest separating axis first: the centroid line.  If the supports of A along
+        # u = d/|d| and of B along -u do not reach each other, the pair is separated (any
+        # axis is a valid separating axis; strict "<" keeps touching pairs).  Rejects about
+        # half of the pairs whose bounding spheres overlap, at one dot product per vertex.
+        if d2 > 0.0:
+            inv = 1.0 / np.sqrt(d2)
+            ux = dx * inv
+            uy = dy * inv
+            uz = dz * inv
+            ha = -np.inf
+            for v in range(voff[si + 1] - voff[si]):
+                t = rv[i, v, 0] * ux + rv[i, v, 1] * uy + rv[i, v, 2] * uz
+                if t > ha:
+                    ha = t
+            hb = -np.inf
+            for v in range(voff[sj + 1] - voff[sj]):
+                t = -(rv[j, v, 0] * ux + rv[j, v, 1] * uy + rv[j, v, 2] * uz)
+                if t > hb:
+                    hb = t
+            if ha + hb < d2 * inv:
+                continue
+        nord = separating_test(rv, rn, offsets,
+                               i, voff[si + 1] - voff[si], foff[si], foff[si + 1] - foff[si],
+                               sp_radius[si], rin[si],
+                               j, voff[sj + 1] - voff[sj], foff[sj], foff[sj + 1] - foff[sj],
+                               sp_radius[sj], rin[sj],
+                               dx, dy, dz, pdb, key, order)
+        if nord < 0:
+            continue
+        st = clip_reduce(rv, i, voff[si + 1] - voff[si], gvmap, gnbr, gflab, goff[si], goff[si + 1] - goff[si], rn, j, pdb, order, nord,
+                         dx, dy, dz, pos, nbr, flab, sd, idx, res)
+        if st != 0:
+            nover += 1
+            continue
+        vol = res[0]
+        if not vol > 0.0:
+            continue
+        vp = 0.5 * (sp_volume[si] + sp_volume[sj])
+        energy += 0.25 * modulus * vol * vol / vp
+        c = 0.5 * modulus * vol / vp
+        # force on B (= j) is −c ∂V/∂t_B; on A (= i) the opposite
+        fx = -c * res[1]
+        fy = -c * res[2]
+        fz = -c * res[3]
+        add_pair(forces, virial, i, j, fx, fy, fz, dx, dy, dz)
+        # torques −c ∂V/∂ω about each centroid (x − c·r and x + (−c)·r are the same IEEE number)
+        add_pair_torques(torques, i, j, -c * res[7], -c * res[8], -c * res[9],
+                         -c * res[10], -c * res[11], -c * res[12])
+        pair_volume[k] = vol
+        pair_force[k, 0] = fx
+        pair_force[k, 1] = fy
+        pair_force[k, 2] = fz
+        ncont += 1
+        fsum += np.sqrt(fx * fx + fy * fy + fz * fz)
+        # Gauss-Newton normal stiffness ½ Y |∂V/∂t|² / V_p (for the preconditioner only)
+        kc = 0.5 * modulus * (res[1] * res[1] + res[2] * res[2] + res[3] * res[3]) / vp
+        stiffness[i] += kc
+        stiffness[j] += kc
+        bulk += kc * (dx * dx + dy * dy + dz * dz)
+    return energy, forces, torques, virial, ncont, fsum, pair_volume, pair_force, nover, stiffness, bulk
 
 
 @jit
