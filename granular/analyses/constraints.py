@@ -115,6 +115,8 @@ class Constraints(Analysis):
     """
 
     Params = ConstraintParams
+    cost = "cheap"                 # a few vertex tests per contact: 1.3 s for 1600 cubes
+    applies_to = "polyhedra"
 
     def compute(self, data: AnalysisInput) -> dict:
         from ..contacts import default_min_contacts, rattlers

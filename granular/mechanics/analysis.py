@@ -58,6 +58,7 @@ class HessianAnalysis(Analysis):
     """
 
     Params = MechanicsParams
+    cost = "costly"
 
     def compute(self, data: AnalysisInput) -> dict:
         hs = shared_hessian(data, self.params)
@@ -94,6 +95,7 @@ class ModuliAnalysis(Analysis):
     """Relaxed elastic tensor, bulk and shear moduli (:mod:`granular.mechanics.moduli`)."""
 
     Params = MechanicsParams
+    cost = "costly"
 
     def compute(self, data: AnalysisInput) -> dict:
         from .moduli import elastic_moduli
@@ -117,6 +119,7 @@ class ModesAnalysis(Analysis):
     (:mod:`granular.mechanics.modes`)."""
 
     Params = ModesParams
+    cost = "costly"
 
     def compute(self, data: AnalysisInput) -> dict:
         from .modes import vibrational_modes
