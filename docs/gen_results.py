@@ -543,7 +543,7 @@ NOTES = """## Notes
   (recomputed from the stored stages by `granular.protocols.shear.shear_events`, also for files
   written before it).  The non-affine events of the grains (the first above 5× its path median,
   and the largest) and the onset of contraction are diagnostics reported after it, not yields.
-  The rows above that rest on runs of this sitting (section "Issue #14" below) use it; the
+  The runs of the December sitting (the section "Issue #14" of docs/results.md) use it; the
   earlier account of the 1600-cube ramps — the built-in detector and the contraction onset both
   at τ/p = 0.0075, the "largest rearrangement" at 0.0375 and 0.0225 matched to the paper's 0.035
   after the fact — is superseded; those runs were not repeated here (23 CPU-minutes each).
