@@ -136,6 +136,7 @@ ITERATION_CAP = "maximum number of iterations reached"
 WALL_LIMIT = "wall time limit"
 LINE_SEARCH = "line search failed"
 FLOWED = "the cell stretched by a principal strain"
+GAS_UNDER_SHEAR = "cannot carry shear stress"  # σ_int ≠ σ_ext after the bounded re-basings (#14)
 
 
 def assert_clean_stop(result, *reasons: str) -> None:
@@ -503,14 +504,15 @@ def write_initial(path, spec, state):
 @pytest.mark.parametrize("start", ["dilute", "jammed"])
 def test_deviatoric_twice_the_pressure_stops_cleanly(jammed, tmp_path, start):
     """τ_xy = 2p: a frictionless packing cannot carry it, the cell flows.  The run must stop
-    (max_iterations, wall time or the cell-strain guard), unconverged, finite, with a message."""
+    (max_iterations, wall time, the cell-strain guard, or σ_int ≠ σ_ext after the bounded
+    re-basings of the reference cell), unconverged, finite, with a message."""
     spec0, st, p = jammed["spheres"]
     spec = spec_of(SPHERES, p, stress={"pressure": p, "deviatoric": [[0, 2 * p, 0], [2 * p, 0, 0], [0, 0, 0]]},
                    convergence={"max_iterations": 3000, "max_wall_time_s": 20})
     if start == "jammed":
         spec["initial"] = {"kind": "file", "path": write_initial(tmp_path / "jammed.h5", spec0, st)}
     r, _ = run_case(f"spheres-16 τxy=2p from {start}", spec)
-    assert_clean_stop(r, ITERATION_CAP, WALL_LIMIT, FLOWED)
+    assert_clean_stop(r, ITERATION_CAP, WALL_LIMIT, FLOWED, GAS_UNDER_SHEAR)
     assert r.summary["iterations"] <= 3000
     if ITERATION_CAP in r.summary["message"]:
         assert r.summary["iterations"] == 3000
