@@ -7,6 +7,7 @@ broad phase, protocol, analyses, the initial state and each stage's
 """
 from __future__ import annotations
 
+import copy
 from pathlib import Path
 from typing import Callable
 
@@ -111,6 +112,9 @@ class Simulation:
             strategy = self._stage_cells.get(key)
             if strategy is None:
                 strategy = self._stage_cells[key] = registry.create("cells", cell)
+        # each problem binds its own copy of the strategy to its reference metric (the built object
+        # stays unbound), so building the next stage's problem leaves an earlier one intact
+        strategy = copy.copy(strategy)
         return EnthalpyProblem(state, self.evaluator, self.broad_phase, strategy, pressure, deviatoric,
                                limits=StepLimits(lim.displacement, lim.rotation, lim.strain),
                                tolerances=Tolerances(conv.force, conv.stress))

@@ -83,3 +83,15 @@ def test_leaving_irun_early_closes_the_observers():
             break
     gen.close()
     assert Closed.closed and run.result is None
+
+
+def test_a_later_problem_leaves_an_earlier_one_intact():
+    """Each stage's problem binds its own cell strategy: building the next one must not move
+    the reference metric of the one before (its caller_state would silently change)."""
+    sim = _sim()
+    state = sim.initial_state()
+    first = sim.problem(state, 1e-3, np.zeros((3, 3)))
+    before = first.caller_state(first.x0).cell.copy()
+    grown = type(state)(state.cell * 1.5, state.fractional, state.orientations, state.species, state.shapes)
+    sim.problem(grown, 1e-3, np.zeros((3, 3)))
+    np.testing.assert_array_equal(first.caller_state(first.x0).cell, before)
