@@ -43,10 +43,13 @@ def test_pair_loop_identical_for_one_and_two_threads():
     m = len(args[15])
     assert m > 4 * clip.PAIR_CHUNK          # the work really is split into several items
     serial = clip.overlap_pair_loop(*args)
+    m = len(args[15])
+    res = np.full((m + 7, clip.PAIR_RESULT_SIZE), np.nan)     # larger than needed, garbage inside
+    status = np.full(m + 7, 1, dtype=np.int8)
     with threads(1):
-        one = clip.overlap_pair_loop_parallel(*args)
+        one = clip.overlap_pair_loop_parallel(*args, res, status)
     with threads(2):
-        two = clip.overlap_pair_loop_parallel(*args)
+        two = clip.overlap_pair_loop_parallel(*args, res, status)   # buffers reused
     assert serial[4] > 100                   # contacts
     assert _bytes(one) == _bytes(serial)
     assert _bytes(two) == _bytes(serial)

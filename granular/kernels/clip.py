@@ -1047,20 +1047,23 @@ def overlap_pair_loop(voff, verts, foff, normals, offsets, goff, gvmap, gnbr, gf
 @jit
 def overlap_pair_loop_parallel(voff, verts, foff, normals, offsets, goff, gvmap, gnbr, gflab,
                                sp_volume, sp_radius, species, positions, orientations, cell,
-                               pair_i, pair_j, pair_shift, modulus):
+                               pair_i, pair_j, pair_shift, modulus, res, status):
     """:func:`overlap_pair_loop` with the rotations and the narrow phase shared among numba's threads.
 
     The per-pair results are computed in parallel (:func:`pair_clip_results`) and
     then accumulated serially in pair order, so the returned numbers are those of
     :func:`overlap_pair_loop`, bit for bit, for any thread count.
+
+    ``res`` (≥ M, 10) float64 and ``status`` (≥ M,) int8 are work buffers (their
+    contents are overwritten); a caller that evaluates many times keeps them, so
+    that large lists do not map and zero fresh memory at every call (at 700 000
+    pairs that cost 30 % more CPU on two threads).
     """
     n = positions.shape[0]
     m = pair_i.shape[0]
     rv = np.empty((n, _species_max(voff), 3))
     rn = np.empty((n, _species_max(foff), 3))
     rotate_species_parallel(voff, verts, foff, normals, species, orientations, rv, rn)
-    res = np.empty((m, PAIR_RESULT_SIZE))
-    status = np.empty(m, dtype=np.int8)
     pair_clip_results(voff, foff, offsets, goff, gvmap, gnbr, gflab, sp_radius, species, positions,
                       cell, pair_i, pair_j, pair_shift, rv, rn, species_inradius(foff, offsets), res, status)
     return _accumulate(sp_volume, species, positions, cell, pair_i, pair_j, pair_shift, modulus,

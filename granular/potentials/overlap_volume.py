@@ -1,6 +1,8 @@
 """Overlap-volume potential between soft convex polyhedra (Smith et al., PRE 89, 042203 (2014))."""
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 from pydantic import Field
 
@@ -41,7 +43,19 @@ class BoundOverlapVolume(BoundPotential):
         volumes = np.array([float(s.volume) for s in shapes])
         radii = np.array([max(float(s.circumradius), float(np.linalg.norm(p["verts"], axis=1).max()))
                           for s, p in zip(shapes, packs)])
-        return {"tables": tables, "volumes": volumes, "radii": radii}
+        # work buffers of the parallel pair loop, per calling thread (kept between evaluations)
+        return {"tables": tables, "volumes": volumes, "radii": radii, "_work": threading.local()}
+
+    def _buffers(self, m: int):
+        """Per-pair work buffers of :func:`~granular.kernels.clip.overlap_pair_loop_parallel`."""
+        from ..kernels.clip import PAIR_RESULT_SIZE
+
+        work = self._work
+        res = getattr(work, "res", None)
+        if res is None or res.shape[0] < m:
+            work.res = res = np.empty((max(m, 1024) * 5 // 4, PAIR_RESULT_SIZE))
+            work.status = np.empty(res.shape[0], dtype=np.int8)
+        return res, work.status
 
     def _run(self, positions, orientations, cell, pair_i, pair_j, pair_shift):
         from .._numba import active_threads
@@ -58,13 +72,14 @@ class BoundOverlapVolume(BoundPotential):
             raise ValueError(f"orientations must have shape ({n}, 4), got {orientations.shape}")
         # the same numbers either way; the thread pool only where there is work to share
         parallel = active_threads() > 1 and len(pair_i) >= PARALLEL_MIN_PAIRS
-        loop = overlap_pair_loop_parallel if parallel else overlap_pair_loop
-        out = loop(*self.tables, self.volumes, self.radii, self.species,
-                   positions, orientations, np.ascontiguousarray(cell, dtype=np.float64),
-                   np.ascontiguousarray(pair_i, dtype=np.int64),
-                   np.ascontiguousarray(pair_j, dtype=np.int64),
-                   np.ascontiguousarray(pair_shift, dtype=np.float64),
-                   float(self.potential.params.modulus))
+        args = (*self.tables, self.volumes, self.radii, self.species,
+                positions, orientations, np.ascontiguousarray(cell, dtype=np.float64),
+                np.ascontiguousarray(pair_i, dtype=np.int64),
+                np.ascontiguousarray(pair_j, dtype=np.int64),
+                np.ascontiguousarray(pair_shift, dtype=np.float64),
+                float(self.potential.params.modulus))
+        out = (overlap_pair_loop_parallel(*args, *self._buffers(len(pair_i))) if parallel
+               else overlap_pair_loop(*args))
         if out[8] != 0:
             raise RuntimeError(f"clip work buffers overflowed for {out[8]} pairs (please report)")
         return out
