@@ -133,9 +133,18 @@ class MeshPolyhedron(ConvexPolyhedron):
 
     @classmethod
     def example_params(cls) -> dict:
-        """A unit cube written as STL into a fresh temporary directory."""
+        """A unit cube written as STL into this process's temporary folder (made on the first
+        call, removed when the interpreter exits)."""
         import trimesh
 
-        path = os.path.join(tempfile.mkdtemp(prefix="granular-mesh-"), "cube.stl")
-        trimesh.creation.box(extents=(1.0, 1.0, 1.0)).export(path)
+        global _EXAMPLE_DIR
+        if _EXAMPLE_DIR is None:
+            _EXAMPLE_DIR = tempfile.TemporaryDirectory(prefix="granular-mesh-")
+        path = os.path.join(_EXAMPLE_DIR.name, "cube.stl")
+        if not os.path.exists(path):
+            trimesh.creation.box(extents=(1.0, 1.0, 1.0)).export(path)
         return {"path": path}
+
+
+#: The folder of :meth:`MeshPolyhedron.example_params` (one per process, removed at exit).
+_EXAMPLE_DIR = None
