@@ -77,7 +77,8 @@ def run(n: int, seed: int, variable: bool, targets=(1e-8, 1e-10), time_limit: fl
         ``tool``, ``wall_s``/``cpu_s`` (judge excluded), ``judge_s``, ``iterations`` (CG
         iterations summed over all calls), ``evaluations`` (LAMMPS force evaluations),
         ``minimize_calls``, ``marks`` (per target: the counters after the first call whose
-        state the judge passes, and the judge's figures) and ``judge`` (final state).
+        state the judge passes, the same at the check before, between which the crossing
+        lies, and the judge's figures) and ``judge`` (final state).
     """
     lammps = _lammps()
     positions, diam, cell = ref.initial_config(n, seed)
@@ -87,6 +88,7 @@ def run(n: int, seed: int, variable: bool, targets=(1e-8, 1e-10), time_limit: fl
     pending = sorted(targets, reverse=True)
     totals = {"iterations": 0, "evaluations": 0, "minimize_calls": 0, "judge_s": 0.0, "judge_cpu_s": 0.0}
     marks: dict[str, dict] = {}
+    previous = {"wall_s": 0.0, "cpu_s": 0.0, "evaluations": 0}
     c0, t0 = time.process_time(), time.perf_counter()
     lmp = lammps(cmdargs=["-log", str(log), "-screen", "none", "-nocite"])
     k = {s: ref.EPSILON / (2.0 * s * s) for s in (ref.D_SMALL, ref.D_LARGE, 0.5 * (ref.D_SMALL + ref.D_LARGE))}
@@ -146,8 +148,11 @@ min_modify line forcezero
             wall, cpu = elapsed()
             while final and pending and figures["worst"] <= pending[0]:
                 level = pending.pop(0)
+                # the crossing lies between the previous check and this one
                 marks[f"{level:.0e}"] = {"wall_s": wall, "cpu_s": cpu, **{key: totals[key] for key in
-                                         ("iterations", "evaluations", "minimize_calls")}, "judge": figures}
+                                         ("iterations", "evaluations", "minimize_calls")},
+                                         "previous_check": dict(previous), "judge": figures}
+            previous.update(wall_s=wall, cpu_s=cpu, evaluations=totals["evaluations"])
             if figures["worst"] <= min(targets) or wall > time_limit:
                 return "target reached" if figures["worst"] <= min(targets) else "time limit"
             if figures["worst"] < 0.5 * best:
