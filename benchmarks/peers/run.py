@@ -112,8 +112,11 @@ def main(argv=None) -> int:
         ap.error(f"--targets: each must lie in (0, 1), got {args.targets}")
     from granular.io.atomic import atomic_write_text, probe_writable
 
-    args.out.mkdir(parents=True, exist_ok=True)
-    probe_writable(args.out / "summary.json")
+    try:
+        args.out.mkdir(parents=True, exist_ok=True)
+        probe_writable(args.out / "summary.json")
+    except (OSError, ValueError) as exc:
+        ap.error(f"--out: cannot write results in {args.out}: {exc}")
     meta = {"argv": sys.argv, "time": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
             "python": platform.python_version(), "nproc": os.cpu_count(), "loadavg_start": os.getloadavg()}
     runs = []
