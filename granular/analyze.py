@@ -1,7 +1,6 @@
 """``granular analyze``: run analyses on a saved state and store them in the file."""
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
@@ -32,8 +31,7 @@ def _analyze_file(path: str | Path, names: list[str] | None = None) -> dict:
 
     path = Path(path)
     data = read_run(path)
-    stored = data.get("spec")
-    stored = json.loads(stored) if isinstance(stored, str) else stored
+    stored = data.get("spec")  # JSON text or its data: RunSpec.from_stored takes either
     spec = RunSpec.from_stored(stored, source=f"{path} (stored spec)")
     shapes = spec.shapes                 # built once, while the spec was validated
     entries = [{"kind": n} for n in names] if names else default_entries(spec.analyses, shapes)
@@ -87,8 +85,7 @@ def ensure_analyses(path: str | Path, names, *, who: str = "granular", note=None
     if not missing:
         return []
     data = read_run(path)
-    stored = data.get("spec")
-    stored = json.loads(stored) if isinstance(stored, str) else stored
+    stored = data.get("spec")  # JSON text or its data: RunSpec.from_stored takes either
     shapes = RunSpec.from_stored(stored, source=f"{path} (stored spec)").shapes
     todo = [n for n in missing if registry.load("analyses", n).applies(shapes)]
     if not todo:

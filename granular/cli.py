@@ -63,8 +63,7 @@ def cmd_run(args) -> int:
     if args.resume:
         out = args.resume
         data = read_run(out)
-        stored = data.get("spec")
-        stored = json.loads(stored) if isinstance(stored, str) else stored
+        stored = data.get("spec")  # JSON text or its data: RunSpec.from_stored takes either
         spec = RunSpec.from_stored(stored, source=f"{out} (stored spec)")
         if args.spec is not None:
             from .spec import same_spec

@@ -97,30 +97,30 @@ class Totals:
     wall: float = 0.0
 
 
+#: The run summary's figures that are the last stage's own (the counts are the run's totals).
+_FROM_LAST_STAGE = tuple(k for k in RunSummary.model_fields if k in StageResult.model_fields
+                         and k not in ("iterations", "evaluations", "converged"))
+
+
 def run_summary(n_grains: int, spec, done: list[StageResult], totals: Totals, elapsed: float,
                 protocol: ProtocolSummary | None = None, outcome: str | None = None,
                 stopped: bool = False) -> RunSummary:
     """The :class:`RunSummary` of the stages ``done`` (the last stage's figures, the totals,
     the protocol's figures and the outcome)."""
     last = done[-1] if done else None
-    get = (lambda k, d=None: d) if last is None else (lambda k, d=None: getattr(last, k))  # noqa: E731
-    nan = float("nan")
-    s = dict(n_grains=int(n_grains), density=get("density", nan),
-             pressure_ext=get("pressure_ext", spec.stress.pressure),
-             pressure_ratio=get("pressure_ratio", nan), max_shear_ratio=get("max_shear_ratio", nan),
-             iterations=int(totals.iterations), evaluations=int(totals.evaluations),
-             wall_time_s=float(elapsed),
+    if last is not None:
+        s = {k: getattr(last, k) for k in _FROM_LAST_STAGE}
+    else:
+        nan = float("nan")
+        s = dict(density=nan, pressure_ext=spec.stress.pressure, pressure_ratio=nan, max_shear_ratio=nan)
+    s.update(n_grains=int(n_grains), iterations=int(totals.iterations),
+             evaluations=int(totals.evaluations), wall_time_s=float(elapsed),
              converged=bool(done) and all(d.converged for d in done) and not stopped,
              stages=len(done), outcome=outcome)
-    if last is not None:
-        for key in ("force_residual", "torque_residual", "stress_residual", "enthalpy", "energy",
-                    "n_contacts", "contact_number", "n_rattlers", "mean_contact_depth", "message",
-                    "cell_width_ratio"):
-            s[key] = getattr(last, key)
-        if last.cell_width_ratio < 1.0:
-            s["warning"] = (f"the cell's thinnest width is {last.cell_width_ratio:.2f} × the largest "
-                            "grain's interaction diameter: a grain can touch its own periodic images, "
-                            "so the packing describes a periodic film, not bulk; use more grains")
+    if last is not None and last.cell_width_ratio < 1.0:
+        s["warning"] = (f"the cell's thinnest width is {last.cell_width_ratio:.2f} × the largest "
+                        "grain's interaction diameter: a grain can touch its own periodic images, "
+                        "so the packing describes a periodic film, not bulk; use more grains")
     for key in ("modulus", "epsilon"):
         if key in spec.potential:
             s[key] = spec.potential[key]

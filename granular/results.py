@@ -25,9 +25,8 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, ClassVar
 
-import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, SerializeAsAny
 
 #: Columns of the recorded history, in order.
@@ -51,9 +50,16 @@ class _Record(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=True)
 
     # -- the flat mapping view ------------------------------------------------
+    #: Fields whose own figures are merged into the flat view (dicts or records).
+    _nested: ClassVar[tuple[str, ...]] = ()
+
     def flat(self) -> dict[str, Any]:
         """Every figure as one flat dict (nested records merged in, unset ones as ``None``)."""
-        return {k: getattr(self, k) for k in type(self).model_fields}
+        out = {k: getattr(self, k) for k in type(self).model_fields if k not in self._nested}
+        for k in self._nested:
+            part = getattr(self, k)
+            out.update(part.flat() if isinstance(part, _Record) else part)
+        return out
 
     def _always_shown(self) -> frozenset:
         return frozenset()
@@ -173,11 +179,7 @@ class StageResult(_Record):
         default_factory=dict, description="Scalars of the analyses run after this stage, keyed "
         "'<analysis kind>.<figure>'.")
 
-    def flat(self) -> dict[str, Any]:
-        out = {k: getattr(self, k) for k in type(self).model_fields if k not in ("measures", "analysis")}
-        out.update(self.measures)
-        out.update(self.analysis)
-        return out
+    _nested: ClassVar[tuple[str, ...]] = ("measures", "analysis")
 
     @classmethod
     def from_flat(cls, data: dict, measures: type[StageMeasures] | None = None) -> "StageResult":
@@ -230,10 +232,7 @@ class RunSummary(_Record):
     protocol: SerializeAsAny[ProtocolSummary] = Field(default_factory=ProtocolSummary,
                                                       description="The protocol's own figures.")
 
-    def flat(self) -> dict[str, Any]:
-        out = {k: getattr(self, k) for k in type(self).model_fields if k != "protocol"}
-        out.update(self.protocol.flat())
-        return out
+    _nested: ClassVar[tuple[str, ...]] = ("protocol",)
 
     def _always_shown(self) -> frozenset:
         return self.protocol._always_shown()
@@ -281,11 +280,6 @@ class RunResult:
     spec: Any
     analysis: dict = field(default_factory=dict)
     analysis_errors: dict = field(default_factory=dict)
-
-
-def history_arrays(columns: dict) -> dict[str, np.ndarray]:
-    """The history as one float/int array per column of :data:`HISTORY_COLUMNS`."""
-    return {c: np.asarray(columns.get(c, [])) for c in HISTORY_COLUMNS}
 
 
 #: Figures every run summary has (the rest depend on the stages run and the protocol).

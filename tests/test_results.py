@@ -52,7 +52,7 @@ def test_finished_file_gives_back_its_summary(kind, tmp_path):
     assert isinstance(first.summary, RunSummary)
     assert isinstance(first.summary.protocol, type(sim.protocol).Summary)
     assert all(isinstance(s, StageResult) for s in first.stages)
-    assert first.summary["outcome"] in ("completed", "not converged") or first.summary["outcome"]
+    assert first.summary["outcome"] == "completed" and first.summary["converged"]
 
     again = read_result(out, Simulation(_spec(kind)))
     assert again.summary.same_as(first.summary), _diff(first.summary, again.summary)
