@@ -456,7 +456,7 @@ def test_analyze_names_mechanics(tmp_path):
     assert a["moduli"]["bulk_modulus"] > 0 and a["moduli"]["shear_modulus_xy"] > 0
     assert a["hessian"]["nnz"] > 0 and a["hessian"]["error"] < 1e-5
     assert a["modes"]["negative_modes"] == 0
-    assert a["constraints"]["applicable"] is False or a["constraints"]["applicable"] == 0
+    assert a["constraints"]["applicable"] is False
     from scipy.sparse import csr_matrix
 
     H = csr_matrix((a["hessian"]["data"], a["hessian"]["indices"], a["hessian"]["indptr"]),

@@ -11,7 +11,7 @@ import math
 
 import numpy as np
 import pytest
-from conftest import run_cli, sphere_spec, write_json
+from conftest import last_json_line, run_cli, sphere_spec, write_json
 
 import granular
 from granular import registry
@@ -90,8 +90,7 @@ def test_resumed_shear_ramp_keeps_every_figure_on_the_command_line(tmp_path):
     assert first.returncode in (0, 1), first.stderr
     again = run_cli("run", "--resume", out, "--json", "--quiet")
     assert again.returncode == first.returncode, again.stderr
-    a = json.loads(first.stdout.strip().splitlines()[-1])
-    b = json.loads(again.stdout.strip().splitlines()[-1])
+    a, b = last_json_line(first.stdout), last_json_line(again.stdout)
     a.pop("wall_time_s")
     b.pop("wall_time_s")
     for key in ("outcome", "shear_modulus", "yield_step", "shear_strain", "stages"):

@@ -746,6 +746,34 @@ PARALLEL_MIN_PAIRS = 2048
 PAIR_CHUNK = 256
 
 
+@jit(inline=True)
+def centroid_axis_separates(rv, voff, i, si, j, sj, dx, dy, dz, d2):
+    """Cheapest separating axis first: the centroid line.  If the supports of A along
+    ``u = d/|d|`` and of B along ``-u`` do not reach each other, the pair is separated (any
+    axis is a valid separating axis; strict ``<`` keeps touching pairs).  Rejects about half
+    of the pairs whose bounding spheres overlap, at one dot product per vertex.
+
+    ``rv`` (N, V, 3) lab-frame vertices, ``voff`` species vertex offsets, ``d = (dx, dy, dz)``
+    the branch vector ``r_j − r_i + h n``, ``d2 = |d|²``.  Returns False for coincident centroids."""
+    if not d2 > 0.0:
+        return False
+    inv = 1.0 / np.sqrt(d2)
+    ux = dx * inv
+    uy = dy * inv
+    uz = dz * inv
+    ha = -np.inf
+    for v in range(voff[si + 1] - voff[si]):
+        t = rv[i, v, 0] * ux + rv[i, v, 1] * uy + rv[i, v, 2] * uz
+        if t > ha:
+            ha = t
+    hb = -np.inf
+    for v in range(voff[sj + 1] - voff[sj]):
+        t = -(rv[j, v, 0] * ux + rv[j, v, 1] * uy + rv[j, v, 2] * uz)
+        if t > hb:
+            hb = t
+    return ha + hb < d2 * inv
+
+
 @jit(parallel=True)
 def rotate_species_parallel(voff, verts, foff, normals, species, orientations, rv, rn):
     """:func:`rotate_species` with the grains shared among numba's threads (same numbers)."""
@@ -800,27 +828,8 @@ def _clip_range(k0, k1, cap, fmax, voff, foff, offsets, goff, gvmap, gnbr, gflab
         d2 = dx * dx + dy * dy + dz * dz
         if d2 >= rr * rr:
             continue
-        # Cheapest separating axis first: the centroid line.  If the supports of A along
-        # u = d/|d| and of B along -u do not reach each other, the pair is separated (any
-        # axis is a valid separating axis; strict "<" keeps touching pairs).  Rejects about
-        # half of the pairs whose bounding spheres overlap, at one dot product per vertex.
-        if d2 > 0.0:
-            inv = 1.0 / np.sqrt(d2)
-            ux = dx * inv
-            uy = dy * inv
-            uz = dz * inv
-            ha = -np.inf
-            for v in range(voff[si + 1] - voff[si]):
-                t = rv[i, v, 0] * ux + rv[i, v, 1] * uy + rv[i, v, 2] * uz
-                if t > ha:
-                    ha = t
-            hb = -np.inf
-            for v in range(voff[sj + 1] - voff[sj]):
-                t = -(rv[j, v, 0] * ux + rv[j, v, 1] * uy + rv[j, v, 2] * uz)
-                if t > hb:
-                    hb = t
-            if ha + hb < d2 * inv:
-                continue
+        if centroid_axis_separates(rv, voff, i, si, j, sj, dx, dy, dz, d2):
+            continue
         nord = separating_test(rv, rn, offsets,
                                i, voff[si + 1] - voff[si], foff[si], foff[si + 1] - foff[si],
                                sp_radius[si], rin[si],
@@ -982,27 +991,8 @@ def overlap_pair_loop(voff, verts, foff, normals, offsets, goff, gvmap, gnbr, gf
         d2 = dx * dx + dy * dy + dz * dz
         if d2 >= rr * rr:
             continue
-        # Cheapest separating axis first: the centroid line.  If the supports of A along
-        # u = d/|d| and of B along -u do not reach each other, the pair is separated (any
-        # axis is a valid separating axis; strict "<" keeps touching pairs).  Rejects about
-        # half of the pairs whose bounding spheres overlap, at one dot product per vertex.
-        if d2 > 0.0:
-            inv = 1.0 / np.sqrt(d2)
-            ux = dx * inv
-            uy = dy * inv
-            uz = dz * inv
-            ha = -np.inf
-            for v in range(voff[si + 1] - voff[si]):
-                t = rv[i, v, 0] * ux + rv[i, v, 1] * uy + rv[i, v, 2] * uz
-                if t > ha:
-                    ha = t
-            hb = -np.inf
-            for v in range(voff[sj + 1] - voff[sj]):
-                t = -(rv[j, v, 0] * ux + rv[j, v, 1] * uy + rv[j, v, 2] * uz)
-                if t > hb:
-                    hb = t
-            if ha + hb < d2 * inv:
-                continue
+        if centroid_axis_separates(rv, voff, i, si, j, sj, dx, dy, dz, d2):
+            continue
         nord = separating_test(rv, rn, offsets,
                                i, voff[si + 1] - voff[si], foff[si], foff[si + 1] - foff[si],
                                sp_radius[si], rin[si],

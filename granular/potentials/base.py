@@ -239,7 +239,7 @@ class BoundPotential(ABC):
         raise AttributeError(f"{type(self).__name__} is immutable")
 
     def __repr__(self) -> str:
-        return f"{type(self).__name__}({self.potential!r}, n_grains={len(self.species)})"
+        return f"{type(self).__name__}({self.potential!r}, n_grains={self.n_grains})"
 
     def matches(self, shapes, species) -> bool:
         """Whether this evaluator was bound for exactly ``shapes`` and ``species``."""
