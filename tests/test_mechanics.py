@@ -251,7 +251,9 @@ def _check_stress_steps(state, pot, tol):
         dtau = np.zeros((3, 3))
         dtau[a, b] = dtau[b, a] = dt
         dtau -= np.trace(dtau) / 3 * np.eye(3)
-        got = _stress_step(state, pot, p, tau0, dtau)
+        # central difference of ±δτ: the second-order response cancels (measured: one-sided
+        # 2.7e-5 / 7.5e-4 relative for these spheres / tetrahedra, central 4e-8 / 1.8e-5)
+        got = 0.5 * (_stress_step(state, pot, p, tau0, dtau) - _stress_step(state, pot, p, tau0, -dtau))
         dsig = -np.array([dtau[0, 0], dtau[1, 1], dtau[2, 2], dtau[1, 2], dtau[0, 2], dtau[0, 1]])
         pred = m.compliance @ dsig
         assert np.abs(got - pred).max() < tol * np.abs(pred).max(), (a, b, got, pred)
@@ -265,15 +267,15 @@ def _check_stress_steps(state, pot, tol):
 
 
 def test_moduli_stress_steps_spheres(spheres):
-    """Route (a): a stress step of 1e-4 p with full relaxation strains the packing by S·δσ
-    (nonlinearity ~1e-4 relative)."""
+    """Route (a): stress steps of ±1e-4 p with full relaxation strain the packing by ±S·δσ
+    (central difference: the error is third order in the step and the relaxation's 1e-12)."""
     st, pot, p = spheres
-    _check_stress_steps(st, pot, tol=2e-3)
+    _check_stress_steps(st, pot, tol=1e-6)
 
 
 def test_moduli_stress_steps_tetrahedra(tetrahedra):
     st, pot, p = tetrahedra
-    m = _check_stress_steps(st, pot, tol=2e-3)
+    m = _check_stress_steps(st, pot, tol=1e-4)
     assert m.bulk_modulus > 0 and m.shear_modulus_xy > 0 and m.summary()["min_eigenvalue"] > 0
 
 
