@@ -46,9 +46,12 @@ def test_yield_criterion_is_silent_on_elastic_paths():
         for _ in range(200):
             tau, eps, *_ = _elastic_path(rng, both_signs=both)
             assert detect_yield(tau, eps) is None
-    # the criterion is not vacuous: k below the scatter × softening fires on some paths
-    fired = sum(detect_yield(*_elastic_path(rng)[:2], jump=3.0) is not None for _ in range(50))
-    assert fired > 0
+    # the criterion is not vacuous and the paths test it near its edge: their largest step
+    # compliance over the running median lies between 3 and 5 (k = 3 fires on about a third of
+    # them, k = 5 on none), so k = 10 passes this scatter by a margin of 2-3x, no more
+    fired = [sum(detect_yield(*_elastic_path(rng, both_signs=both)[:2], jump=k) is not None
+                 for _ in range(100) for both in (True, False)) for k in (3.0, 5.0)]
+    assert fired[0] > 20 and fired[1] == 0
 
 
 @pytest.mark.parametrize("where", [0, 1, 7, 25, 39])
