@@ -1,6 +1,7 @@
 """Shared fixtures and helpers of the core test suite."""
 from __future__ import annotations
 
+import importlib
 import json
 import os
 import subprocess
@@ -14,6 +15,20 @@ ROOT = Path(__file__).resolve().parents[1]
 EXAMPLES = ROOT / "examples"
 #: The console script of the venv running the tests (falls back to ``python -m granular.cli``).
 _SCRIPT = Path(sys.executable).with_name("granular")
+
+
+def require(module: str):
+    """Import ``module``, a package of granular's ``[test]`` extra.
+
+    A missing one fails the test instead of skipping it: the README's test command installs
+    the extra, so a skip would only hide a broken install.  (Only OVITO, outside the extra,
+    is skipped when absent.)
+    """
+    try:
+        return importlib.import_module(module)
+    except ImportError as exc:  # pragma: no cover - a broken install
+        pytest.fail(f"{module} is part of granular's [test] extra (pip install -e '.[test]'): {exc}",
+                    pytrace=False)
 
 
 def granular_cmd(*args) -> list[str]:

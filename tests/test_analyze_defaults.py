@@ -13,7 +13,7 @@ from granular.analyses.base import APPLIES_TO, COSTS, Analysis
 from granular.analyze import analyze_file, default_entries
 from granular.spec import RunSpec
 
-from conftest import run_cli, sphere_spec
+from conftest import run_cli, sphere_spec, require
 
 CHEAP_FOR_POLYHEDRA = {"contacts", "stress", "rdf", "translational-order", "nematic", "face-contacts",
                        "shape-descriptors"}
@@ -107,7 +107,7 @@ def test_analyze_cli_without_names_on_spheres(runs, tmp_path):
 
 
 def test_render_computes_the_missing_face_contacts(runs, tmp_path, capsys):
-    pytest.importorskip("matplotlib")
+    require("matplotlib")
     from granular.export.render import render_run
 
     path = _copy(runs, "cubes.h5", tmp_path)
@@ -127,7 +127,7 @@ def test_render_computes_the_missing_face_contacts(runs, tmp_path, capsys):
 
 
 def test_plot_computes_the_missing_rdf_and_angles(runs, tmp_path, capsys):
-    pytest.importorskip("matplotlib")
+    require("matplotlib")
     from granular.export.plot import plot_all, plot_file
 
     path = _copy(runs, "cubes.h5", tmp_path)
@@ -140,7 +140,7 @@ def test_plot_computes_the_missing_rdf_and_angles(runs, tmp_path, capsys):
 
 
 def test_plot_angles_of_spheres_still_refused(runs, tmp_path):
-    pytest.importorskip("matplotlib")
+    require("matplotlib")
     from granular.export.plot import plot_file
 
     path = _copy(runs, "spheres.h5", tmp_path)

@@ -19,7 +19,9 @@ import math
 import numpy as np
 import pytest
 
-pytest.importorskip("coxeter")
+from conftest import require
+
+require("coxeter")
 
 import test_contract_shapes as contract  # noqa: E402  (the shape contract checks)
 

@@ -7,6 +7,8 @@ import sys
 
 import numpy as np
 import pytest
+
+from conftest import require
 from scipy.spatial.transform import Rotation
 
 from granular import registry
@@ -83,7 +85,7 @@ def test_upper_triangular_box_convention():
 
 # --------------------------------------------------------------------------- GSD
 def test_gsd_box_positions_shapes_orientations(skewed_run, tmp_path):
-    gsd_hoomd = pytest.importorskip("gsd.hoomd")
+    gsd_hoomd = require("gsd.hoomd")
     st = read_state(skewed_run).wrapped()
     out = tmp_path / "skewed.gsd"
     res = export_gsd(skewed_run, out)
@@ -128,7 +130,7 @@ def test_gsd_box_positions_shapes_orientations(skewed_run, tmp_path):
 
 
 def test_gsd_pair_distances_match_granular(skewed_run, tmp_path):
-    gsd_hoomd = pytest.importorskip("gsd.hoomd")
+    gsd_hoomd = require("gsd.hoomd")
     from granular.broadphase.celllist import CellList
 
     st = read_state(skewed_run)
@@ -155,7 +157,7 @@ def test_gsd_pair_distances_match_granular(skewed_run, tmp_path):
 
 
 def test_gsd_round_trip(skewed_run, tmp_path):
-    pytest.importorskip("gsd.hoomd")
+    require("gsd.hoomd")
     st = read_state(skewed_run)
     out = tmp_path / "rt.gsd"
     export_gsd(skewed_run, out)
@@ -181,7 +183,7 @@ def test_gsd_round_trip(skewed_run, tmp_path):
 
 
 def test_gsd_spheres_only(tmp_path):
-    pytest.importorskip("gsd.hoomd")
+    require("gsd.hoomd")
     st = _state(n_tet=0, n_sph=10)
     st = State(st.cell, st.fractional, None, np.zeros(10, int), [st.shapes[1]])
     path = _write(tmp_path / "s.h5", st)
@@ -216,7 +218,7 @@ def test_xyz_round_trip(skewed_run, tmp_path):
 
 
 def test_xyz_reads_in_ase(skewed_run, tmp_path):
-    ase_io = pytest.importorskip("ase.io")
+    ase_io = require("ase.io")
     st = read_state(skewed_run).wrapped()
     out = tmp_path / "a.xyz"
     export_xyz(skewed_run, out)
@@ -231,8 +233,8 @@ def test_xyz_reads_in_ase(skewed_run, tmp_path):
 
 # --------------------------------------------------------------------------- freud
 def test_freud_rdf_agrees_with_granular(tmp_path):
-    pytest.importorskip("gsd.hoomd")
-    freud = pytest.importorskip("freud")
+    require("gsd.hoomd")
+    freud = require("freud")
     import gsd.hoomd
 
     from granular.analyses.base import AnalysisInput
@@ -261,7 +263,7 @@ def test_freud_rdf_agrees_with_granular(tmp_path):
 
 # --------------------------------------------------------------------------- render
 def test_render_png(tmp_path):
-    pytest.importorskip("matplotlib")
+    require("matplotlib")
     from granular.export.render import render_run
 
     st = _state(n_tet=12, n_sph=6)
@@ -333,7 +335,7 @@ def test_cli_module_import_is_cheap():
 @pytest.mark.parametrize("fmt", ["gsd", "xyz"])
 def test_run_starts_from_an_exported_packing(tmp_path, fmt):
     """A packing exported to GSD / extended XYZ starts a new run (initial kind 'file')."""
-    pytest.importorskip("gsd") if fmt == "gsd" else None
+    require("gsd") if fmt == "gsd" else None
     import granular
 
     base = {"seed": 5, "grains": [{"shape": {"kind": "tetrahedron"}, "count": 12}],

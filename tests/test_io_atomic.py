@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import require
 from granular import registry
 from granular.io import atomic
 from granular.io.atomic import (UnsafeTargetError, atomic_path, atomic_write_bytes,
@@ -49,7 +50,7 @@ def _write_h5(path):
 
 
 def _write_gsd(path):
-    pytest.importorskip("gsd")
+    require("gsd")
     from granular.export.gsd import write_gsd
 
     write_gsd(_state(), path)
@@ -64,7 +65,7 @@ def _write_xyz(path):
 
 
 def _write_png(path):
-    pytest.importorskip("matplotlib")
+    require("matplotlib")
     from matplotlib.figure import Figure
 
     from granular.export.plot import save_figure

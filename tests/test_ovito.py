@@ -17,7 +17,9 @@ import h5py
 import numpy as np
 import pytest
 
-pytest.importorskip("gsd")
+from conftest import require
+
+require("gsd")
 pytest.importorskip("ovito")
 
 import granular  # noqa: E402

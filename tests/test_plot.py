@@ -3,9 +3,9 @@ from __future__ import annotations
 
 import pytest
 
-from conftest import run_cli, sphere_spec, write_json
+from conftest import run_cli, sphere_spec, write_json, require
 
-pytest.importorskip("matplotlib")
+require("matplotlib")
 
 
 def _run_spec(tmp_path, name, spec):

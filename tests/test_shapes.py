@@ -10,6 +10,8 @@ import sys
 import numpy as np
 import pytest
 
+from conftest import require
+
 from granular import registry, shapes
 from granular.shapes.mesh import MeshPolyhedron
 from granular.shapes.octahedral import OctahedralFamily, edge_to_face_length_ratio, octahedral_vertices
@@ -276,7 +278,7 @@ def test_many_coplanar_points_polygonal_prism():
 
 
 def test_fine_noisy_sphere_mesh_is_closed():
-    trimesh = pytest.importorskip("trimesh")
+    trimesh = require("trimesh")
     x = trimesh.creation.icosphere(subdivisions=3).vertices
     x = x + np.random.default_rng(0).normal(scale=1e-7, size=x.shape)
     p = ConvexPolyhedron(vertices=x.tolist())
@@ -428,7 +430,7 @@ def _tetra_points():
 
 @pytest.mark.parametrize("ext", ["stl", "obj", "ply"])
 def test_mesh_round_trip(tmp_path, ext):
-    trimesh = pytest.importorskip("trimesh")
+    trimesh = require("trimesh")
     pts = _tetra_points()
     mesh = trimesh.Trimesh(vertices=pts, faces=[[0, 2, 1], [0, 1, 3], [1, 2, 3], [0, 3, 2]])
     assert mesh.is_watertight
@@ -451,7 +453,7 @@ def test_mesh_example_params_cube():
 
 
 def test_mesh_errors(tmp_path):
-    trimesh = pytest.importorskip("trimesh")
+    trimesh = require("trimesh")
     with pytest.raises(ValueError, match="missing.stl.*does not exist"):
         MeshPolyhedron(path=str(tmp_path / "missing.stl"))
     garbage = tmp_path / "garbage.stl"
@@ -482,7 +484,7 @@ def test_mesh_errors(tmp_path):
 
 def test_mesh_non_convex_via_concatenated_boxes(tmp_path):
     """A watertight non-convex mesh: two disjoint boxes (hull volume >> mesh volume)."""
-    trimesh = pytest.importorskip("trimesh")
+    trimesh = require("trimesh")
     a = trimesh.creation.box()
     b = trimesh.creation.box()
     b.apply_translation([3, 0, 0])

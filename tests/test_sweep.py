@@ -17,10 +17,10 @@ import pytest
 import granular
 from granular.spec import SpecError
 
-from conftest import ROOT, run_cli, write_json
+from conftest import ROOT, run_cli, write_json, require
 
-pytest.importorskip("distributed")
-pytest.importorskip("pandas")
+require("distributed")
+require("pandas")
 
 from granular.sweep import load_sweep, point_name  # noqa: E402
 from granular.sweep import run as sweep_run  # noqa: E402
