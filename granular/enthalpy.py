@@ -221,11 +221,10 @@ class EnthalpyProblem:
         h, hinv, ginv, V, lam, Q = self._geometry(g)
         q = self.orientations(omega)
         pairs = self.verlet.update(s, h)
-        r = s @ h.T
-        ev = self.potential.evaluate(r, q, h, pairs.i, pairs.j, pairs.shift)
-        H = ev.energy + self.pressure * V + float(np.sum(self.T * g))
         grad = np.empty(self.size)
-        grad[self.sl_pos] = (-(ev.forces @ h)).ravel()
+        ev = self.potential.evaluate_lattice(s, q, h, pairs.i, pairs.j, pairs.shift,
+                                             grad[self.sl_pos].reshape(self.n, 3))
+        H = ev.energy + self.pressure * V + float(np.sum(self.T * g))
         if self.n_rot:
             grad[self.sl_rot] = rotvec_gradient(np.ascontiguousarray(omega),
                                                 np.ascontiguousarray(-ev.torques[self.oriented_index])).ravel()

@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .._numba import jit
+from .._numba import jit, prange
 
 
 @jit(inline=True)
@@ -130,36 +130,237 @@ def radial_pairs(law, params, positions, diameters, cell, pair_i, pair_j, pair_s
     n_contacts = 0
     fsum = 0.0
     bulk = 0.0
+    # the virial is summed in registers (the same additions in the same order as
+    # ``virial[a, b] += …`` would do, so the same bits) and stored once at the end
+    w00 = virial[0, 0]
+    w01 = virial[0, 1]
+    w02 = virial[0, 2]
+    w10 = virial[1, 0]
+    w11 = virial[1, 1]
+    w12 = virial[1, 2]
+    w20 = virial[2, 0]
+    w21 = virial[2, 1]
+    w22 = virial[2, 2]
     for k in range(pair_i.shape[0]):
         i = pair_i[k]
         j = pair_j[k]
-        n0 = pair_shift[k, 0]
-        n1 = pair_shift[k, 1]
-        n2 = pair_shift[k, 2]
-        dx = positions[j, 0] - positions[i, 0] + cell[0, 0] * n0 + cell[0, 1] * n1 + cell[0, 2] * n2
-        dy = positions[j, 1] - positions[i, 1] + cell[1, 0] * n0 + cell[1, 1] * n1 + cell[1, 2] * n2
-        dz = positions[j, 2] - positions[i, 2] + cell[2, 0] * n0 + cell[2, 1] * n1 + cell[2, 2] * n2
-        sig = 0.5 * (diameters[i] + diameters[j])
-        r2 = dx * dx + dy * dy + dz * dz
+        dx, dy, dz, sig, r2 = _separation(positions, diameters, cell, pair_shift, i, j, k)
         if r2 >= sig * sig:
             continue
-        r = np.sqrt(r2)
-        e, fmag, kc = law(r, sig, params)
+        e, fmag, kc, fx, fy, fz = _contact(law, params, dx, dy, dz, sig, r2)
         energy += e
         n_contacts += 1
         fsum += fmag
         stiffness[i] += kc
         stiffness[j] += kc
         bulk += kc * r2
-        if r > 0.0:
-            fx = fmag * dx / r
-            fy = fmag * dy / r
-            fz = fmag * dz / r
-        else:  # coincident centres: the force direction is undefined; take none
-            fx = 0.0
-            fy = 0.0
-            fz = 0.0
-        add_pair(forces, virial, i, j, fx, fy, fz, dx, dy, dz)
+        forces[j, 0] += fx
+        forces[j, 1] += fy
+        forces[j, 2] += fz
+        forces[i, 0] -= fx
+        forces[i, 1] -= fy
+        forces[i, 2] -= fz
+        w00 += fx * dx
+        w01 += fx * dy
+        w02 += fx * dz
+        w10 += fy * dx
+        w11 += fy * dy
+        w12 += fy * dz
+        w20 += fz * dx
+        w21 += fz * dy
+        w22 += fz * dz
+    virial[0, 0] = w00
+    virial[0, 1] = w01
+    virial[0, 2] = w02
+    virial[1, 0] = w10
+    virial[1, 1] = w11
+    virial[1, 2] = w12
+    virial[2, 0] = w20
+    virial[2, 1] = w21
+    virial[2, 2] = w22
+    return energy, n_contacts, fsum, bulk
+
+
+@jit(inline=True)
+def _separation(positions, diameters, cell, pair_shift, i, j, k):
+    """Branch vector ``l = r_j − r_i + h n_k``, contact distance ``σ_ij`` and ``|l|²`` of pair ``k``."""
+    n0 = pair_shift[k, 0]
+    n1 = pair_shift[k, 1]
+    n2 = pair_shift[k, 2]
+    dx = positions[j, 0] - positions[i, 0] + cell[0, 0] * n0 + cell[0, 1] * n1 + cell[0, 2] * n2
+    dy = positions[j, 1] - positions[i, 1] + cell[1, 0] * n0 + cell[1, 1] * n1 + cell[1, 2] * n2
+    dz = positions[j, 2] - positions[i, 2] + cell[2, 0] * n0 + cell[2, 1] * n1 + cell[2, 2] * n2
+    sig = 0.5 * (diameters[i] + diameters[j])
+    return dx, dy, dz, sig, dx * dx + dy * dy + dz * dz
+
+
+@jit(inline=True, cache=False)
+def _contact(law, params, dx, dy, dz, sig, r2):
+    """Energy, ``−dE/dr``, stiffness and the force on ``j`` of a contact (``r2 < σ²``)."""
+    r = np.sqrt(r2)
+    e, fmag, kc = law(r, sig, params)
+    if r > 0.0:
+        fx = fmag * dx / r
+        fy = fmag * dy / r
+        fz = fmag * dz / r
+    else:  # coincident centres: the force direction is undefined; take none
+        fx = 0.0
+        fy = 0.0
+        fz = 0.0
+    return e, fmag, kc, fx, fy, fz
+
+
+#: Pair lists shorter than this use the serial loop even inside ``threads(n > 1)``.
+PARALLEL_MIN_PAIRS = 2048
+
+#: Pairs per work item of the parallel radial loop (fixed: the split does not depend on
+#: the thread count).
+PAIR_CHUNK = 512
+
+#: Columns of the per-pair work array of :func:`radial_pairs_parallel`:
+#: ``[contact (0/1), E, −dE/dr, d²E/dr², F (3), l (3), |l|²]``.
+RADIAL_RESULT_SIZE = 11
+
+
+@jit
+def incidence(pair_i, pair_j, n):
+    """Each grain's pairs in increasing pair order (CSR): grain ``g``'s pairs are
+    ``idx[ptr[g]:ptr[g + 1]]``; a pair of a grain with its own image (``i == j``) is listed once."""
+    m = pair_i.shape[0]
+    ptr = np.zeros(n + 1, dtype=np.int64)
+    for k in range(m):
+        ptr[pair_i[k] + 1] += 1
+        if pair_j[k] != pair_i[k]:
+            ptr[pair_j[k] + 1] += 1
+    for g in range(n):
+        ptr[g + 1] += ptr[g]
+    fill = ptr[:-1].copy()
+    idx = np.empty(ptr[n], dtype=np.int64)
+    for k in range(m):
+        a = pair_i[k]
+        idx[fill[a]] = k
+        fill[a] += 1
+        b = pair_j[k]
+        if b != a:
+            idx[fill[b]] = k
+            fill[b] += 1
+    return ptr, idx
+
+
+@jit(inline=True, cache=False)
+def radial_pairs_parallel(law, params, positions, diameters, cell, pair_i, pair_j, pair_shift, forces,
+                          virial, stiffness, ptr, idx, work):
+    """:func:`radial_pairs` shared among numba's threads, with the same bits for any thread count.
+
+    Three passes: (1) every pair's contact data into ``work`` (M, :data:`RADIAL_RESULT_SIZE`),
+    in parallel over fixed chunks of :data:`PAIR_CHUNK` pairs; (2) the energy, counters and
+    virial summed serially in pair order; (3) each grain's force and stiffness gathered in
+    parallel over grains from its pairs in increasing pair order (``ptr, idx`` from
+    :func:`incidence`).  Every sum is taken in the order of the serial loop, so the result
+    is bit for bit that of :func:`radial_pairs` (with zeroed accumulators).  ``forces`` and
+    ``stiffness`` are overwritten, ``virial`` is added to.
+    """
+    m = pair_i.shape[0]
+    n = positions.shape[0]
+    nchunk = (m + PAIR_CHUNK - 1) // PAIR_CHUNK
+    for c in prange(nchunk):
+        for k in range(c * PAIR_CHUNK, min(m, (c + 1) * PAIR_CHUNK)):
+            i = pair_i[k]
+            j = pair_j[k]
+            dx, dy, dz, sig, r2 = _separation(positions, diameters, cell, pair_shift, i, j, k)
+            if r2 >= sig * sig:
+                work[k, 0] = 0.0
+                continue
+            e, fmag, kc, fx, fy, fz = _contact(law, params, dx, dy, dz, sig, r2)
+            work[k, 0] = 1.0
+            work[k, 1] = e
+            work[k, 2] = fmag
+            work[k, 3] = kc
+            work[k, 4] = fx
+            work[k, 5] = fy
+            work[k, 6] = fz
+            work[k, 7] = dx
+            work[k, 8] = dy
+            work[k, 9] = dz
+            work[k, 10] = r2
+    energy = 0.0
+    n_contacts = 0
+    fsum = 0.0
+    bulk = 0.0
+    w00 = virial[0, 0]
+    w01 = virial[0, 1]
+    w02 = virial[0, 2]
+    w10 = virial[1, 0]
+    w11 = virial[1, 1]
+    w12 = virial[1, 2]
+    w20 = virial[2, 0]
+    w21 = virial[2, 1]
+    w22 = virial[2, 2]
+    for k in range(m):
+        if work[k, 0] == 0.0:
+            continue
+        energy += work[k, 1]
+        n_contacts += 1
+        fsum += work[k, 2]
+        bulk += work[k, 3] * work[k, 10]
+        fx = work[k, 4]
+        fy = work[k, 5]
+        fz = work[k, 6]
+        dx = work[k, 7]
+        dy = work[k, 8]
+        dz = work[k, 9]
+        w00 += fx * dx
+        w01 += fx * dy
+        w02 += fx * dz
+        w10 += fy * dx
+        w11 += fy * dy
+        w12 += fy * dz
+        w20 += fz * dx
+        w21 += fz * dy
+        w22 += fz * dz
+    virial[0, 0] = w00
+    virial[0, 1] = w01
+    virial[0, 2] = w02
+    virial[1, 0] = w10
+    virial[1, 1] = w11
+    virial[1, 2] = w12
+    virial[2, 0] = w20
+    virial[2, 1] = w21
+    virial[2, 2] = w22
+    for g in prange(n):
+        f0 = 0.0
+        f1 = 0.0
+        f2 = 0.0
+        kg = 0.0
+        for q in range(ptr[g], ptr[g + 1]):
+            k = idx[q]
+            if work[k, 0] == 0.0:
+                continue
+            kc = work[k, 3]
+            if pair_i[k] == g:
+                if pair_j[k] == g:   # a grain and its own image: +F then −F, as the serial loop
+                    kg += kc
+                    kg += kc
+                    f0 += work[k, 4]
+                    f1 += work[k, 5]
+                    f2 += work[k, 6]
+                    f0 -= work[k, 4]
+                    f1 -= work[k, 5]
+                    f2 -= work[k, 6]
+                    continue
+                kg += kc
+                f0 -= work[k, 4]
+                f1 -= work[k, 5]
+                f2 -= work[k, 6]
+            else:
+                kg += kc
+                f0 += work[k, 4]
+                f1 += work[k, 5]
+                f2 += work[k, 6]
+        forces[g, 0] = f0
+        forces[g, 1] = f1
+        forces[g, 2] = f2
+        stiffness[g] = kg
     return energy, n_contacts, fsum, bulk
 
 

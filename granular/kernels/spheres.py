@@ -1,8 +1,11 @@
 """Harmonic soft spheres: the pair law, lifted by the shared radial pair loop."""
 from __future__ import annotations
 
+import numpy as np
+
 from .._numba import jit
-from .pairs import radial_contacts, radial_pairs
+from .lattice import lattice_gradient, to_cartesian
+from .pairs import radial_contacts, radial_pairs, radial_pairs_parallel
 
 
 @jit(inline=True)
@@ -33,6 +36,45 @@ def harmonic_pairs(positions, diameters, cell, pair_i, pair_j, pair_shift, epsil
     """
     return radial_pairs(harmonic_law, epsilon, positions, diameters, cell, pair_i, pair_j, pair_shift,
                         forces, virial, stiffness)
+
+
+@jit
+def harmonic_lattice(fractional, diameters, cell, pair_i, pair_j, pair_shift, epsilon, gradient):
+    """One whole evaluation in one call: ``r = h s``, :func:`harmonic_pairs`, ``∂U/∂s = −hᵀ F``.
+
+    ``gradient`` (N, 3) receives ``−hᵀ F_k`` per grain.  Returns ``(energy, n_contacts,
+    Σ|F_k|, bulk, forces (N, 3), virial (3, 3), stiffness (N,))``, the same bits as
+    ``harmonic_pairs(fractional @ cell.T, …)`` followed by ``-(forces @ cell)`` where the
+    BLAS products use FMA (:mod:`granular.kernels.lattice`).
+    """
+    n = fractional.shape[0]
+    positions = np.empty((n, 3))
+    to_cartesian(fractional, cell, positions)
+    forces = np.zeros((n, 3))
+    virial = np.zeros((3, 3))
+    stiffness = np.zeros(n)
+    e, nc, fsum, bulk = radial_pairs(harmonic_law, epsilon, positions, diameters, cell, pair_i, pair_j,
+                                     pair_shift, forces, virial, stiffness)
+    lattice_gradient(forces, cell, gradient)
+    return e, nc, fsum, bulk, forces, virial, stiffness
+
+
+@jit(parallel=True)
+def harmonic_lattice_parallel(fractional, diameters, cell, pair_i, pair_j, pair_shift, epsilon, gradient,
+                              ptr, idx, work):
+    """:func:`harmonic_lattice` shared among numba's threads, the same bits for any thread count
+    (:func:`granular.kernels.pairs.radial_pairs_parallel`; ``ptr, idx`` from
+    :func:`granular.kernels.pairs.incidence` of the pair list, ``work`` at least (M, 11))."""
+    n = fractional.shape[0]
+    positions = np.empty((n, 3))
+    to_cartesian(fractional, cell, positions)
+    forces = np.empty((n, 3))
+    virial = np.zeros((3, 3))
+    stiffness = np.empty(n)
+    e, nc, fsum, bulk = radial_pairs_parallel(harmonic_law, epsilon, positions, diameters, cell, pair_i,
+                                              pair_j, pair_shift, forces, virial, stiffness, ptr, idx, work)
+    lattice_gradient(forces, cell, gradient)
+    return e, nc, fsum, bulk, forces, virial, stiffness
 
 
 @jit

@@ -275,6 +275,33 @@ class BoundPotential(ABC):
         Evaluation
         """
 
+    def evaluate_lattice(self, fractional: np.ndarray, orientations: np.ndarray | None, cell: np.ndarray,
+                         pair_i: np.ndarray, pair_j: np.ndarray, pair_shift: np.ndarray,
+                         gradient: np.ndarray) -> Evaluation:
+        """:meth:`evaluate` at ``r = h s``, writing the lattice gradient ``∂U/∂s_k = −hᵀ F_k``.
+
+        What :class:`~granular.enthalpy.EnthalpyProblem` calls once per evaluation.  The
+        default is ``evaluate(fractional @ cell.T, …)`` and ``gradient[:] = -(forces @ cell)``;
+        a potential may fuse the transforms into its kernel (the harmonic spheres do) as
+        long as the numbers stay the same.
+
+        Parameters
+        ----------
+        fractional : ndarray, shape (N, 3)
+            Lattice coordinates ``s`` (C-contiguous).
+        orientations, cell, pair_i, pair_j, pair_shift
+            As for :meth:`evaluate`.
+        gradient : ndarray, shape (N, 3)
+            Output: ``−hᵀ F_k`` for each grain.
+
+        Returns
+        -------
+        Evaluation
+        """
+        ev = self.evaluate(fractional @ cell.T, orientations, cell, pair_i, pair_j, pair_shift)
+        gradient[...] = -(ev.forces @ cell)
+        return ev
+
     def contacts(self, positions, orientations, cell, pair_i, pair_j, pair_shift) -> Contacts:
         """Per-contact forces and overlaps over candidate pairs (for summaries and analyses).
 

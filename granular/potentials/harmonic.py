@@ -1,6 +1,8 @@
 """Harmonic soft spheres (O'Hern, Silbert, Liu & Nagel, PRE 68, 011306 (2003))."""
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 from pydantic import Field
 
@@ -23,7 +25,25 @@ class BoundHarmonicSpheres(BoundPotential):
 
     def _tables(self, potential, shapes, species) -> dict:
         diam = np.array([s.diameter for s in shapes], dtype=float)
-        return {"diameters": np.ascontiguousarray(diam[species])}
+        # the parallel loop's per-pair buffer and the pair list's incidence, per calling thread
+        return {"diameters": np.ascontiguousarray(diam[species]), "_work": threading.local()}
+
+    def _parallel_buffers(self, pair_i, pair_j):
+        """``(ptr, idx, work)`` of :func:`~granular.kernels.spheres.harmonic_lattice_parallel`.
+
+        The incidence is kept for the latest pair list (the same ``pair_i``/``pair_j``
+        objects, which pair lists never modify in place) and rebuilt for a new one."""
+        from ..kernels.pairs import RADIAL_RESULT_SIZE, incidence
+
+        w = self._work
+        if getattr(w, "pairs", None) is None or w.pairs[0] is not pair_i or w.pairs[1] is not pair_j:
+            w.ptr, w.idx = incidence(pair_i, pair_j, self.species.shape[0])
+            w.pairs = (pair_i, pair_j)
+        m = pair_i.shape[0]
+        work = getattr(w, "res", None)
+        if work is None or work.shape[0] < m:
+            w.res = work = np.empty((max(m, 1024) * 5 // 4, RADIAL_RESULT_SIZE))
+        return w.ptr, w.idx, work
 
     def evaluate(self, positions, orientations, cell, pair_i, pair_j, pair_shift) -> Evaluation:
         from ..kernels.spheres import harmonic_pairs
@@ -34,6 +54,28 @@ class BoundHarmonicSpheres(BoundPotential):
         stiffness = np.zeros(n)
         e, nc, fsum, bulk = harmonic_pairs(positions, self.diameters, cell, pair_i, pair_j, pair_shift,
                                            self.potential.params.epsilon, forces, virial, stiffness)
+        return Evaluation(float(e), forces, None, virial, int(nc), float(fsum), stiffness, float(bulk))
+
+    def evaluate_lattice(self, fractional, orientations, cell, pair_i, pair_j, pair_shift,
+                         gradient) -> Evaluation:
+        """One compiled call (:func:`~granular.kernels.spheres.harmonic_lattice`): the same
+        numbers as the default, shared among threads inside ``threads(n > 1)``
+        (:func:`~granular.kernels.spheres.harmonic_lattice_parallel`, the same bits)."""
+        from .._numba import active_threads
+        from ..kernels.pairs import PARALLEL_MIN_PAIRS
+        from ..kernels.spheres import harmonic_lattice, harmonic_lattice_parallel
+
+        if fractional.shape[0] < 2:   # BLAS takes another path for one row; keep its numbers
+            return super().evaluate_lattice(fractional, orientations, cell, pair_i, pair_j, pair_shift,
+                                            gradient)
+        eps = self.potential.params.epsilon
+        if active_threads() > 1 and len(pair_i) >= PARALLEL_MIN_PAIRS:
+            out = harmonic_lattice_parallel(fractional, self.diameters, cell, pair_i, pair_j, pair_shift, eps,
+                                            gradient, *self._parallel_buffers(pair_i, pair_j))
+        else:
+            out = harmonic_lattice(fractional, self.diameters, cell, pair_i, pair_j, pair_shift, eps,
+                                   gradient)
+        e, nc, fsum, bulk, forces, virial, stiffness = out
         return Evaluation(float(e), forces, None, virial, int(nc), float(fsum), stiffness, float(bulk))
 
     def contacts(self, positions, orientations, cell, pair_i, pair_j, pair_shift) -> Contacts:
