@@ -218,47 +218,64 @@ PARALLEL_MIN_PAIRS = 2048
 PAIR_CHUNK = 512
 
 #: Columns of the per-pair work array of :func:`radial_pairs_parallel`:
-#: ``[contact (0/1), E, −dE/dr, d²E/dr², F (3), l (3), |l|²]``.
+#: ``[F (3), d²E/dr², E, −dE/dr, l (3), |l|², contact (0/1)]`` (zeros for a pair out of contact).
 RADIAL_RESULT_SIZE = 11
 
 
 @jit
 def incidence(pair_i, pair_j, n):
-    """Each grain's pairs in increasing pair order (CSR): grain ``g``'s pairs are
-    ``idx[ptr[g]:ptr[g + 1]]``; a pair of a grain with its own image (``i == j``) is listed once."""
+    """Each grain's pair roles in increasing pair order (CSR) for the force gather.
+
+    Grain ``g``'s entries are ``idx[ptr[g]:ptr[g + 1]]`` (pair indices) with ``sign``
+    ``+1`` where ``g`` is the pair's ``j`` (the force acts on it) and ``−1`` where it is
+    ``i``.  A pair of a grain with its own image (``i == j``) gives two entries, ``+1``
+    then ``−1``, the order of the serial loop's two updates.
+    """
     m = pair_i.shape[0]
     ptr = np.zeros(n + 1, dtype=np.int64)
     for k in range(m):
         ptr[pair_i[k] + 1] += 1
-        if pair_j[k] != pair_i[k]:
-            ptr[pair_j[k] + 1] += 1
+        ptr[pair_j[k] + 1] += 1
     for g in range(n):
         ptr[g + 1] += ptr[g]
     fill = ptr[:-1].copy()
-    idx = np.empty(ptr[n], dtype=np.int64)
+    idx = np.empty(2 * m, dtype=np.int64)
+    sign = np.empty(2 * m)
     for k in range(m):
         a = pair_i[k]
-        idx[fill[a]] = k
-        fill[a] += 1
         b = pair_j[k]
-        if b != a:
-            idx[fill[b]] = k
-            fill[b] += 1
-    return ptr, idx
+        if a == b:
+            idx[fill[a]] = k
+            sign[fill[a]] = 1.0
+            fill[a] += 1
+            idx[fill[a]] = k
+            sign[fill[a]] = -1.0
+            fill[a] += 1
+            continue
+        idx[fill[a]] = k
+        sign[fill[a]] = -1.0
+        fill[a] += 1
+        idx[fill[b]] = k
+        sign[fill[b]] = 1.0
+        fill[b] += 1
+    return ptr, idx, sign
 
 
 @jit(inline=True, cache=False)
 def radial_pairs_parallel(law, params, positions, diameters, cell, pair_i, pair_j, pair_shift, forces,
-                          virial, stiffness, ptr, idx, work):
+                          virial, stiffness, ptr, idx, sign, work):
     """:func:`radial_pairs` shared among numba's threads, with the same bits for any thread count.
 
     Three passes: (1) every pair's contact data into ``work`` (M, :data:`RADIAL_RESULT_SIZE`),
     in parallel over fixed chunks of :data:`PAIR_CHUNK` pairs; (2) the energy, counters and
     virial summed serially in pair order; (3) each grain's force and stiffness gathered in
-    parallel over grains from its pairs in increasing pair order (``ptr, idx`` from
+    parallel over grains from its pairs in increasing pair order (``ptr, idx, sign`` from
     :func:`incidence`).  Every sum is taken in the order of the serial loop, so the result
-    is bit for bit that of :func:`radial_pairs` (with zeroed accumulators).  ``forces`` and
-    ``stiffness`` are overwritten, ``virial`` is added to.
+    is bit for bit that of :func:`radial_pairs` with zeroed accumulators: a pair out of
+    contact adds exact zeros (``x + 0.0 = x`` for every ``x`` but ``−0.0``, and sums that
+    start at ``+0.0`` never become ``−0.0`` in round-to-nearest), and ``f + (−1)·F`` is
+    ``f − F`` exactly; the passes have no data-dependent branches.  ``forces``,
+    ``stiffness`` and ``virial`` are overwritten.
     """
     m = pair_i.shape[0]
     n = positions.shape[0]
@@ -269,46 +286,45 @@ def radial_pairs_parallel(law, params, positions, diameters, cell, pair_i, pair_
             j = pair_j[k]
             dx, dy, dz, sig, r2 = _separation(positions, diameters, cell, pair_shift, i, j, k)
             if r2 >= sig * sig:
-                work[k, 0] = 0.0
+                for a in range(RADIAL_RESULT_SIZE):
+                    work[k, a] = 0.0
                 continue
             e, fmag, kc, fx, fy, fz = _contact(law, params, dx, dy, dz, sig, r2)
-            work[k, 0] = 1.0
-            work[k, 1] = e
-            work[k, 2] = fmag
+            work[k, 0] = fx
+            work[k, 1] = fy
+            work[k, 2] = fz
             work[k, 3] = kc
-            work[k, 4] = fx
-            work[k, 5] = fy
-            work[k, 6] = fz
-            work[k, 7] = dx
-            work[k, 8] = dy
-            work[k, 9] = dz
-            work[k, 10] = r2
+            work[k, 4] = e
+            work[k, 5] = fmag
+            work[k, 6] = dx
+            work[k, 7] = dy
+            work[k, 8] = dz
+            work[k, 9] = r2
+            work[k, 10] = 1.0
     energy = 0.0
-    n_contacts = 0
+    contacts = 0.0
     fsum = 0.0
     bulk = 0.0
-    w00 = virial[0, 0]
-    w01 = virial[0, 1]
-    w02 = virial[0, 2]
-    w10 = virial[1, 0]
-    w11 = virial[1, 1]
-    w12 = virial[1, 2]
-    w20 = virial[2, 0]
-    w21 = virial[2, 1]
-    w22 = virial[2, 2]
+    w00 = 0.0
+    w01 = 0.0
+    w02 = 0.0
+    w10 = 0.0
+    w11 = 0.0
+    w12 = 0.0
+    w20 = 0.0
+    w21 = 0.0
+    w22 = 0.0
     for k in range(m):
-        if work[k, 0] == 0.0:
-            continue
-        energy += work[k, 1]
-        n_contacts += 1
-        fsum += work[k, 2]
-        bulk += work[k, 3] * work[k, 10]
-        fx = work[k, 4]
-        fy = work[k, 5]
-        fz = work[k, 6]
-        dx = work[k, 7]
-        dy = work[k, 8]
-        dz = work[k, 9]
+        fx = work[k, 0]
+        fy = work[k, 1]
+        fz = work[k, 2]
+        dx = work[k, 6]
+        dy = work[k, 7]
+        dz = work[k, 8]
+        energy += work[k, 4]
+        contacts += work[k, 10]
+        fsum += work[k, 5]
+        bulk += work[k, 3] * work[k, 9]
         w00 += fx * dx
         w01 += fx * dy
         w02 += fx * dz
@@ -334,34 +350,16 @@ def radial_pairs_parallel(law, params, positions, diameters, cell, pair_i, pair_
         kg = 0.0
         for q in range(ptr[g], ptr[g + 1]):
             k = idx[q]
-            if work[k, 0] == 0.0:
-                continue
-            kc = work[k, 3]
-            if pair_i[k] == g:
-                if pair_j[k] == g:   # a grain and its own image: +F then −F, as the serial loop
-                    kg += kc
-                    kg += kc
-                    f0 += work[k, 4]
-                    f1 += work[k, 5]
-                    f2 += work[k, 6]
-                    f0 -= work[k, 4]
-                    f1 -= work[k, 5]
-                    f2 -= work[k, 6]
-                    continue
-                kg += kc
-                f0 -= work[k, 4]
-                f1 -= work[k, 5]
-                f2 -= work[k, 6]
-            else:
-                kg += kc
-                f0 += work[k, 4]
-                f1 += work[k, 5]
-                f2 += work[k, 6]
+            sg = sign[q]
+            f0 += sg * work[k, 0]
+            f1 += sg * work[k, 1]
+            f2 += sg * work[k, 2]
+            kg += work[k, 3]
         forces[g, 0] = f0
         forces[g, 1] = f1
         forces[g, 2] = f2
         stiffness[g] = kg
-    return energy, n_contacts, fsum, bulk
+    return energy, int(contacts), fsum, bulk
 
 
 @jit(inline=True, cache=False)

@@ -61,18 +61,19 @@ def harmonic_lattice(fractional, diameters, cell, pair_i, pair_j, pair_shift, ep
 
 @jit(parallel=True)
 def harmonic_lattice_parallel(fractional, diameters, cell, pair_i, pair_j, pair_shift, epsilon, gradient,
-                              ptr, idx, work):
+                              ptr, idx, sign, work):
     """:func:`harmonic_lattice` shared among numba's threads, the same bits for any thread count
-    (:func:`granular.kernels.pairs.radial_pairs_parallel`; ``ptr, idx`` from
+    (:func:`granular.kernels.pairs.radial_pairs_parallel`; ``ptr, idx, sign`` from
     :func:`granular.kernels.pairs.incidence` of the pair list, ``work`` at least (M, 11))."""
     n = fractional.shape[0]
     positions = np.empty((n, 3))
     to_cartesian(fractional, cell, positions)
     forces = np.empty((n, 3))
-    virial = np.zeros((3, 3))
+    virial = np.empty((3, 3))
     stiffness = np.empty(n)
     e, nc, fsum, bulk = radial_pairs_parallel(harmonic_law, epsilon, positions, diameters, cell, pair_i,
-                                              pair_j, pair_shift, forces, virial, stiffness, ptr, idx, work)
+                                              pair_j, pair_shift, forces, virial, stiffness, ptr, idx, sign,
+                                              work)
     lattice_gradient(forces, cell, gradient)
     return e, nc, fsum, bulk, forces, virial, stiffness
 

@@ -29,7 +29,7 @@ class BoundHarmonicSpheres(BoundPotential):
         return {"diameters": np.ascontiguousarray(diam[species]), "_work": threading.local()}
 
     def _parallel_buffers(self, pair_i, pair_j):
-        """``(ptr, idx, work)`` of :func:`~granular.kernels.spheres.harmonic_lattice_parallel`.
+        """``(ptr, idx, sign, work)`` of :func:`~granular.kernels.spheres.harmonic_lattice_parallel`.
 
         The incidence is kept for the latest pair list (the same ``pair_i``/``pair_j``
         objects, which pair lists never modify in place) and rebuilt for a new one."""
@@ -37,13 +37,13 @@ class BoundHarmonicSpheres(BoundPotential):
 
         w = self._work
         if getattr(w, "pairs", None) is None or w.pairs[0] is not pair_i or w.pairs[1] is not pair_j:
-            w.ptr, w.idx = incidence(pair_i, pair_j, self.species.shape[0])
+            w.ptr, w.idx, w.sign = incidence(pair_i, pair_j, self.species.shape[0])
             w.pairs = (pair_i, pair_j)
         m = pair_i.shape[0]
         work = getattr(w, "res", None)
         if work is None or work.shape[0] < m:
             w.res = work = np.empty((max(m, 1024) * 5 // 4, RADIAL_RESULT_SIZE))
-        return w.ptr, w.idx, work
+        return w.ptr, w.idx, w.sign, work
 
     def evaluate(self, positions, orientations, cell, pair_i, pair_j, pair_shift) -> Evaluation:
         from ..kernels.spheres import harmonic_pairs
