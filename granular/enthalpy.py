@@ -27,7 +27,7 @@ import numpy as np
 
 from .broadphase.base import VerletList
 from .kernels.cell3 import (floored_inverse_stiffness, geometry, max_displacement, max_row_norm,
-                            metric_derivative, spectral_radius_sym)
+                            metric_derivative, strain_radius)
 from .kernels.rotation import compose_rotvec, rotvec_gradient
 from .optimizers.base import Check
 from .potentials.base import bound
@@ -148,6 +148,7 @@ class EnthalpyProblem:
             tau = Rf.T @ tau @ Rf
         h0inv = np.linalg.inv(self.h0)
         self.T = 0.5 * self.V0 * h0inv @ tau @ h0inv.T
+        self._deviatoric_load = bool(np.any(self.T))
         self.deviatoric = tau
         self.size = 3 * self.n + 3 * self.n_rot + cell.n_variables
         self._slices()
@@ -176,7 +177,7 @@ class EnthalpyProblem:
 
     def _geometry(self, g):
         geo = geometry(np.ascontiguousarray(g))
-        if not geo[3] > 0 or not np.all(np.isfinite(g)):
+        if not geo[3] > 0:   # not finite, or not positive definite
             raise FloatingPointError(f"cell metric is not positive definite: {g.tolist()}")
         return geo
 
@@ -224,7 +225,9 @@ class EnthalpyProblem:
         grad = np.empty(self.size)
         ev = self.potential.evaluate_lattice(s, q, h, pairs.i, pairs.j, pairs.shift,
                                              grad[self.sl_pos].reshape(self.n, 3))
-        H = ev.energy + self.pressure * V + float(np.sum(self.T * g))
+        # tr(T g); without a deviatoric stress the sum is ±0.0, and adding it to
+        # U + pV > 0 changes no bit of H
+        H = ev.energy + self.pressure * V + (float(np.sum(self.T * g)) if self._deviatoric_load else 0.0)
         if self.n_rot:
             grad[self.sl_rot] = rotvec_gradient(np.ascontiguousarray(omega),
                                                 np.ascontiguousarray(-ev.torques[self.oriented_index])).ravel()
@@ -289,7 +292,7 @@ class EnthalpyProblem:
                 alpha = min(alpha, self.limits.rotation / wmax)
         if self.cell.n_variables:
             dg = self.cell.direction(direction[self.sl_cell])
-            emax = float(spectral_radius_sym(0.5 * hinv @ dg @ hinv))
+            emax = float(strain_radius(hinv, np.ascontiguousarray(dg)))   # ρ(sym(0.5 * hinv @ dg @ hinv))
             if emax > 0:
                 alpha = min(alpha, self.limits.strain / emax)
         return alpha
@@ -332,6 +335,7 @@ class EnthalpyProblem:
         self.cell.bind(np.asarray(snap["g_ref"], dtype=float))
         self.h0 = np.asarray(snap["h0"], dtype=float)
         self.T = np.asarray(snap["T"], dtype=float)
+        self._deviatoric_load = bool(np.any(self.T))
         self.V0 = float(snap["V0"])
         self.evaluations = int(snap["evaluations"])
         if "basis" in snap:  # checkpoints written before the caller frame was kept lack them

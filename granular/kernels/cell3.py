@@ -4,13 +4,18 @@ from __future__ import annotations
 import numpy as np
 
 from .._numba import jit
+from .lattice import fma
 
 
 @jit
 def geometry(g):
     """From a metric ``g``: ``h = g^(1/2)``, ``h⁻¹``, ``g⁻¹``, ``V = sqrt(det g)``,
     eigenvalues ``λ`` of ``h`` and eigenvectors ``Q`` (columns).  ``V = -1`` if
-    ``g`` is not positive definite."""
+    ``g`` is not finite or not positive definite."""
+    for a in range(3):
+        for b in range(3):
+            if not np.isfinite(g[a, b]):
+                return np.zeros((3, 3)), np.zeros((3, 3)), np.zeros((3, 3)), -1.0, np.zeros(3), np.eye(3)
     mu, Q = np.linalg.eigh(g)
     if not mu[0] > 0.0:
         return np.zeros((3, 3)), np.zeros((3, 3)), np.zeros((3, 3)), -1.0, mu, Q
@@ -120,3 +125,93 @@ def spectral_radius_sym(a):
     s = 0.5 * (a + a.T)
     ev = np.linalg.eigvalsh(s)
     return max(abs(ev[0]), abs(ev[2]))
+
+
+# --------------------------------------------------------------------------------------
+# the variable cell's 3×3 algebra (granular.cells.metric.VariableCell), written as the
+# NumPy expressions it replaces: every product ``A @ B`` is BLAS's FMA chain
+# (:mod:`granular.kernels.lattice`), every elementwise step the same IEEE operation in
+# the same order, so the results are NumPy's bits (checked in tests/test_fused.py)
+# --------------------------------------------------------------------------------------
+@jit(inline=True)
+def mm3(A, B):
+    """``A @ B`` for 3×3 matrices, each entry ``fma(a₂b₂, fma(a₁b₁, a₀b₀))``."""
+    C = np.empty((3, 3))
+    for a in range(3):
+        for b in range(3):
+            C[a, b] = fma(A[a, 2], B[2, b], fma(A[a, 1], B[1, b], A[a, 0] * B[0, b]))
+    return C
+
+
+@jit(inline=True)
+def _sym6(x, diag):
+    """``diag·I + 2x`` (``x`` the six strain variables ``xx, yy, zz, yz, xz, xy``) as
+    ``_EYE + 2.0 * _sym(x)``: ``1.0 + 2x`` on the diagonal, ``0.0 + 2x`` off it."""
+    E = np.empty((3, 3))
+    E[0, 0] = diag + 2.0 * x[0]
+    E[1, 1] = diag + 2.0 * x[1]
+    E[2, 2] = diag + 2.0 * x[2]
+    E[1, 2] = E[2, 1] = 0.0 + 2.0 * x[3]
+    E[0, 2] = E[2, 0] = 0.0 + 2.0 * x[4]
+    E[0, 1] = E[1, 0] = 0.0 + 2.0 * x[5]
+    return E
+
+
+@jit
+def variable_metric(hr, xc):
+    """``g = h_r (I + 2ε) h_r``, symmetrized (``0.5 (g + gᵀ)``)."""
+    g = mm3(mm3(hr, _sym6(xc, 1.0)), hr)
+    out = np.empty((3, 3))
+    for a in range(3):
+        for b in range(3):
+            out[a, b] = 0.5 * (g[a, b] + g[b, a])
+    return out
+
+
+@jit
+def variable_direction(hr, dxc):
+    """``δg = 2 h_r δε h_r`` (``(2 h_r) @ δε @ h_r``)."""
+    E = np.empty((3, 3))
+    E[0, 0] = dxc[0]
+    E[1, 1] = dxc[1]
+    E[2, 2] = dxc[2]
+    E[1, 2] = E[2, 1] = dxc[3]
+    E[0, 2] = E[2, 0] = dxc[4]
+    E[0, 1] = E[1, 0] = dxc[5]
+    return mm3(mm3(2.0 * hr, E), hr)
+
+
+@jit
+def variable_gradient(hr, D):
+    """``∂H/∂ε = w ∘ (2 h_r D h_r)`` at ``xx, yy, zz, yz, xz, xy`` (``w`` 1 on the diagonal, 2 off it)."""
+    A = mm3(mm3(2.0 * hr, D), hr)
+    out = np.empty(6)
+    out[0] = 1.0 * A[0, 0]
+    out[1] = 1.0 * A[1, 1]
+    out[2] = 1.0 * A[2, 2]
+    out[3] = 2.0 * A[1, 2]
+    out[4] = 2.0 * A[0, 2]
+    out[5] = 2.0 * A[0, 1]
+    return out
+
+
+@jit
+def variable_residuals(hr, D, ginv, pressure, V):
+    """``|(h_r D h_r)_ab| / (½ p V sqrt(B_aa B_bb))``, ``B = h_r g⁻¹ h_r``, at the six entries."""
+    A = mm3(mm3(hr, D), hr)
+    B = mm3(mm3(hr, ginv), hr)
+    scale = 0.5 * pressure * V
+    out = np.empty(6)
+    rows = (0, 1, 2, 1, 0, 0)
+    cols = (0, 1, 2, 2, 2, 1)
+    for k in range(6):
+        a = rows[k]
+        b = cols[k]
+        out[k] = abs(A[a, b]) / (scale * np.sqrt(B[a, a] * B[b, b]))
+    return out
+
+
+@jit
+def strain_radius(hinv, dg):
+    """Largest principal strain rate ``ρ(sym(½ h⁻¹ δg h⁻¹))`` of a metric direction ``δg``."""
+    return spectral_radius_sym(mm3(mm3(0.5 * hinv, dg), hinv))
