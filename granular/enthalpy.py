@@ -29,6 +29,7 @@ from .broadphase.base import VerletList
 from .kernels.cell3 import (floored_inverse_stiffness, geometry, max_displacement, max_row_norm,
                             metric_derivative, strain_radius)
 from .kernels.rotation import compose_rotvec, rotvec_gradient
+from .kernels.vector import same_vector
 from .optimizers.base import Check
 from .potentials.base import bound
 from .state import State
@@ -214,7 +215,7 @@ class EnthalpyProblem:
         # Optimizers call preconditioner/max_step/check with the very array they had
         # evaluated (arrays handed to the problem are never mutated afterwards).
         last = self._last
-        if last is not None and (last["xref"] is x or np.array_equal(last["x"], x)):
+        if last is not None and (last["xref"] is x or same_vector(last["x"], x)):
             return last
         s = np.ascontiguousarray(x[self.sl_pos].reshape(self.n, 3))
         omega = x[self.sl_rot].reshape(self.n_rot, 3)
@@ -300,25 +301,24 @@ class EnthalpyProblem:
     def rebase(self, x: np.ndarray):
         """Fold large rotation vectors into the reference orientations and let the
         cell strategy move its reference; ``None`` when nothing changed."""
-        changed = False
-        x = x.copy()
+        out = None
         if self.n_rot:
             omega = x[self.sl_rot].reshape(self.n_rot, 3)
             if np.max(np.abs(omega)) >= 1.0:
                 q = self.orientations(omega)
                 self.q_full = q
                 self.q_ref = q[self.oriented_index].copy()
-                x[self.sl_rot] = 0.0
-                changed = True
+                out = x.copy()
+                out[self.sl_rot] = 0.0
         if self.cell.n_variables:
-            xc = self.cell.rebase(x[self.sl_cell])
+            xc = self.cell.rebase(x[self.sl_cell].copy())
             if xc is not None:
-                x[self.sl_cell] = xc
-                changed = True
-        if not changed:
+                out = x.copy() if out is None else out
+                out[self.sl_cell] = xc
+        if out is None:
             return None
         self._last = None
-        return x
+        return out
 
     def snapshot(self) -> dict:
         """Internal references a checkpoint needs to continue bit-for-bit."""

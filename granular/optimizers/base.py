@@ -25,6 +25,7 @@ override :meth:`~Optimizer.run_loop` instead, see
 """
 from __future__ import annotations
 
+import math
 import threading
 from abc import ABC
 from dataclasses import dataclass, field
@@ -208,8 +209,19 @@ def evaluate(problem: Problem, x: np.ndarray) -> tuple[float, np.ndarray, bool]:
     g = np.asarray(g, dtype=np.float64)
     if g.shape != x.shape:
         raise ValueError(f"gradient has shape {g.shape}, expected {x.shape}")
-    finite = bool(np.isfinite(f) and np.isfinite(g).all())
+    finite = math.isfinite(f) and _all_finite(g.ravel())
     return f, g, finite
+
+
+_all_finite_kernel = None  # granular.kernels.vector.all_finite, imported on first use
+
+
+def _all_finite(a: np.ndarray) -> bool:
+    global _all_finite_kernel
+    if _all_finite_kernel is None:
+        from ..kernels.vector import all_finite
+        _all_finite_kernel = all_finite
+    return bool(_all_finite_kernel(a))
 
 
 def preconditioner(problem: Problem, x: np.ndarray, use: bool) -> np.ndarray:

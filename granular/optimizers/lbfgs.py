@@ -24,6 +24,7 @@ stored pair.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -67,6 +68,15 @@ class LBFGSParams(OptimizerParams):
 
 
 _two_loop = None  # numba kernel, imported on first use
+_trial = None     # granular.kernels.vector.trial_point, imported on first use
+
+
+def _trial_point(x, d, alpha, ref):
+    global _trial
+    if _trial is None:
+        from ..kernels.vector import trial_point
+        _trial = trial_point
+    return _trial(x, d, float(alpha), ref)
 
 
 class _Memory:
@@ -264,13 +274,13 @@ class LBFGS(Optimizer):
         nev = 0
         last = None
         while nev < p.max_linesearch:
-            xt = x + alpha * d
-            if alpha <= lo.alpha or np.array_equal(xt, lo.x) or (hi is not None and alpha >= hi.alpha):
+            xt, at_lo = _trial_point(x, d, alpha, lo.x)   # x + alpha * d, and whether it is lo.x
+            if alpha <= lo.alpha or at_lo or (hi is not None and alpha >= hi.alpha):
                 break  # the step is below the resolution of x
             ft, gt, finite = evaluate(problem, xt)
             nev += 1
             dphi = float(gt @ d) if finite else np.nan
-            finite = finite and np.isfinite(dphi)
+            finite = finite and math.isfinite(dphi)
             t = _Trial(alpha, xt, ft, gt, dphi, finite)
             last = t
             if finite:
@@ -308,7 +318,7 @@ class LBFGS(Optimizer):
                 curv = hi.f - lo.f - lo.dphi * width
                 if curv > 0.0:
                     a_new = lo.alpha - lo.dphi * width * width / (2.0 * curv)
-            if not np.isfinite(a_new):
+            if not math.isfinite(a_new):
                 a_new = lo.alpha + 0.5 * width
             a_new = min(max(a_new, lo.alpha + 1e-3 * width), hi.alpha - 0.1 * width)
             alpha = a_new
