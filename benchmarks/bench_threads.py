@@ -13,7 +13,8 @@ Usage::
         random:cube:12800 --threads 1 2
 
 ``jammed:SHAPE:N`` is the loosely jammed state of ``bench_evaluation.py`` (cached in /tmp);
-``random:SHAPE:N`` a random overlapping configuration at φ = 0.62 (``scaling.py``).
+``random:SHAPE:N`` a random overlapping configuration at φ = 0.62 (``scaling.py``; ``sphere``:
+the bidisperse spheres, whose pair loop is parallel from ``--parallel-spheres-from`` pairs).
 Idle OpenMP threads are made passive (``OMP_WAIT_POLICY=PASSIVE``, as ``granular run`` does).
 """
 from __future__ import annotations
@@ -54,7 +55,13 @@ def main():
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--inner", type=int, default=5)
+    ap.add_argument("--parallel-spheres-from", type=int, default=None,
+                    help="pair count from which the sphere pair loop goes parallel "
+                         "(default: granular.kernels.pairs.PARALLEL_MIN_PAIRS; 0: always)")
     args = ap.parse_args()
+    if args.parallel_spheres_from is not None:
+        from granular.kernels import pairs
+        pairs.PARALLEL_MIN_PAIRS = args.parallel_spheres_from
     rows = []
     print("| state | N | threads | wall ms | CPU ms | wall µs/grain | speed-up (wall) | load before→after |")
     print("|---|---|---|---|---|---|---|---|")

@@ -108,16 +108,21 @@ def test_parallel_sphere_loop_is_the_serial_loop_bit_for_bit():
 
 
 @two_threads
-def test_parallel_sphere_loop_identical_for_one_and_two_threads():
+def test_parallel_sphere_loop_identical_for_one_and_two_threads(monkeypatch):
     s, h, pot, pl = _dense_spheres()
     serial = _serial(s, h, pot, pl)
+    monkeypatch.setattr(kpairs, "PARALLEL_MIN_PAIRS", 1000)
+    calls = []
+    from granular.kernels import spheres
+    par = spheres.harmonic_lattice_parallel
+    monkeypatch.setattr(spheres, "harmonic_lattice_parallel", lambda *a: calls.append(1) or par(*a))
     with threads(2):
         assert _parallel(s, h, pot, pl) == serial
         # through the potential, as a run calls it (the incidence is cached per pair list)
         G = np.empty_like(s)
         ev = pot.evaluate_lattice(s, None, h, pl.i, pl.j, pl.shift, G)
         ev2 = pot.evaluate_lattice(s, None, h, pl.i, pl.j, pl.shift, np.empty_like(s))
-    assert len(pl) >= kpairs.PARALLEL_MIN_PAIRS
+    assert len(calls) == 2 and len(pl) >= kpairs.PARALLEL_MIN_PAIRS
     G1 = np.empty_like(s)
     ref = pot.evaluate_lattice(s, None, h, pl.i, pl.j, pl.shift, G1)
     assert G.tobytes() == G1.tobytes() and ev.forces.tobytes() == ref.forces.tobytes()

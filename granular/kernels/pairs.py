@@ -210,8 +210,11 @@ def _contact(law, params, dx, dy, dz, sig, r2):
     return e, fmag, kc, fx, fy, fz
 
 
-#: Pair lists shorter than this use the serial loop even inside ``threads(n > 1)``.
-PARALLEL_MIN_PAIRS = 2048
+#: Pair lists shorter than this use the serial loop even inside ``threads(n > 1)``.  The
+#: parallel form costs about 1.4× the serial loop on one thread (1600 jammed spheres) and two
+#: parallel regions per evaluation, so it pays only for large lists; 50 000 candidate pairs is
+#: about 8000 bidisperse spheres (docs/performance.md has the measurements).
+PARALLEL_MIN_PAIRS = 50_000
 
 #: Pairs per work item of the parallel radial loop (fixed: the split does not depend on
 #: the thread count).
