@@ -24,7 +24,6 @@ stored pair.
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -280,7 +279,7 @@ class LBFGS(Optimizer):
             ft, gt, finite = evaluate(problem, xt)
             nev += 1
             dphi = float(gt @ d) if finite else np.nan
-            finite = finite and math.isfinite(dphi)
+            finite = finite and np.isfinite(dphi)
             t = _Trial(alpha, xt, ft, gt, dphi, finite)
             last = t
             if finite:
@@ -318,7 +317,7 @@ class LBFGS(Optimizer):
                 curv = hi.f - lo.f - lo.dphi * width
                 if curv > 0.0:
                     a_new = lo.alpha - lo.dphi * width * width / (2.0 * curv)
-            if not math.isfinite(a_new):
+            if not np.isfinite(a_new):
                 a_new = lo.alpha + 0.5 * width
             a_new = min(max(a_new, lo.alpha + 1e-3 * width), hi.alpha - 0.1 * width)
             alpha = a_new

@@ -14,6 +14,26 @@ class HarmonicParams(Parameters):
     epsilon: float = Field(1.0, gt=0, description="Energy scale ε (energy units). Pressure is in ε/length³.")
 
 
+class _Kernels:
+    """The numba modules of the evaluation, imported on first use (validation stays light)."""
+
+    def __init__(self):
+        from .. import _numba
+        from ..kernels import pairs, spheres
+
+        self.pairs, self.spheres, self.active_threads = pairs, spheres, _numba.active_threads
+
+
+_KERNELS = None
+
+
+def _kernels() -> _Kernels:
+    global _KERNELS
+    if _KERNELS is None:
+        _KERNELS = _Kernels()
+    return _KERNELS
+
+
 class BoundHarmonicSpheres(BoundPotential):
     """:class:`HarmonicSpheres` bound to a scene.
 
@@ -61,20 +81,18 @@ class BoundHarmonicSpheres(BoundPotential):
         """One compiled call (:func:`~granular.kernels.spheres.harmonic_lattice`): the same
         numbers as the default, shared among threads inside ``threads(n > 1)``
         (:func:`~granular.kernels.spheres.harmonic_lattice_parallel`, the same bits)."""
-        from .._numba import active_threads
-        from ..kernels.pairs import PARALLEL_MIN_PAIRS
-        from ..kernels.spheres import harmonic_lattice, harmonic_lattice_parallel
-
+        k = _kernels()
         if fractional.shape[0] < 2:   # BLAS takes another path for one row; keep its numbers
             return super().evaluate_lattice(fractional, orientations, cell, pair_i, pair_j, pair_shift,
                                             gradient)
         eps = self.potential.params.epsilon
-        if active_threads() > 1 and len(pair_i) >= PARALLEL_MIN_PAIRS:
-            out = harmonic_lattice_parallel(fractional, self.diameters, cell, pair_i, pair_j, pair_shift, eps,
-                                            gradient, *self._parallel_buffers(pair_i, pair_j))
+        if k.active_threads() > 1 and len(pair_i) >= k.pairs.PARALLEL_MIN_PAIRS:
+            out = k.spheres.harmonic_lattice_parallel(fractional, self.diameters, cell, pair_i, pair_j,
+                                                      pair_shift, eps, gradient,
+                                                      *self._parallel_buffers(pair_i, pair_j))
         else:
-            out = harmonic_lattice(fractional, self.diameters, cell, pair_i, pair_j, pair_shift, eps,
-                                   gradient)
+            out = k.spheres.harmonic_lattice(fractional, self.diameters, cell, pair_i, pair_j, pair_shift,
+                                             eps, gradient)
         e, nc, fsum, bulk, forces, virial, stiffness = out
         return Evaluation(float(e), forces, None, virial, int(nc), float(fsum), stiffness, float(bulk))
 
