@@ -57,7 +57,7 @@ def main():
     ap.add_argument("--inner", type=int, default=5)
     ap.add_argument("--parallel-spheres-from", type=int, default=None,
                     help="pair count from which the sphere pair loop goes parallel "
-                         "(default: granular.kernels.pairs.PARALLEL_MIN_PAIRS; 0: always)")
+                         "(default: granular.kernels.pairs.PARALLEL_MIN_PAIRS, None = never; 0: always)")
     args = ap.parse_args()
     if args.parallel_spheres_from is not None:
         from granular.kernels import pairs

@@ -122,7 +122,7 @@ def test_parallel_sphere_loop_identical_for_one_and_two_threads(monkeypatch):
         G = np.empty_like(s)
         ev = pot.evaluate_lattice(s, None, h, pl.i, pl.j, pl.shift, G)
         ev2 = pot.evaluate_lattice(s, None, h, pl.i, pl.j, pl.shift, np.empty_like(s))
-    assert len(calls) == 2 and len(pl) >= kpairs.PARALLEL_MIN_PAIRS
+    assert len(calls) == 2
     G1 = np.empty_like(s)
     ref = pot.evaluate_lattice(s, None, h, pl.i, pl.j, pl.shift, G1)
     assert G.tobytes() == G1.tobytes() and ev.forces.tobytes() == ref.forces.tobytes()

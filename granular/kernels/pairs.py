@@ -210,15 +210,21 @@ def _contact(law, params, dx, dy, dz, sig, r2):
     return e, fmag, kc, fx, fy, fz
 
 
-#: Pair lists shorter than this use the serial loop even inside ``threads(n > 1)``.  The
-#: parallel form costs about 1.4× the serial loop on one thread (1600 jammed spheres) and two
-#: parallel regions per evaluation, so it pays only for large lists; 50 000 candidate pairs is
-#: about 8000 bidisperse spheres (docs/performance.md has the measurements).
-PARALLEL_MIN_PAIRS = 50_000
+#: Pair lists shorter than this use the serial loop even inside ``threads(n > 1)``; ``None``
+#: (the default): always the serial loop.  The parallel form is bit for bit the serial loop but
+#: costs about 1.4× its CPU on one thread (1600 jammed spheres), and on the shared 2-core
+#: development machine (load ≈ 12) two threads were 2.7–4× slower in wall time than one at
+#: 1600 and 12 800 spheres (docs/performance.md); set a pair count here where two threads
+#: are measured faster (``benchmarks/bench_threads.py --parallel-spheres-from``).
+PARALLEL_MIN_PAIRS: int | None = None
 
 #: Pairs per work item of the parallel radial loop (fixed: the split does not depend on
 #: the thread count).
 PAIR_CHUNK = 512
+
+#: Grains per work item of the force gather of :func:`radial_pairs_parallel` (whole cache
+#: lines of ``forces`` per thread; ``threads(n)`` hands out items one at a time).
+GRAIN_CHUNK = 256
 
 #: Columns of the per-pair work array of :func:`radial_pairs_parallel`:
 #: ``[F (3), d²E/dr², E, −dE/dr, l (3), |l|², contact (0/1)]`` (zeros for a pair out of contact).
@@ -346,22 +352,24 @@ def radial_pairs_parallel(law, params, positions, diameters, cell, pair_i, pair_
     virial[2, 0] = w20
     virial[2, 1] = w21
     virial[2, 2] = w22
-    for g in prange(n):
-        f0 = 0.0
-        f1 = 0.0
-        f2 = 0.0
-        kg = 0.0
-        for q in range(ptr[g], ptr[g + 1]):
-            k = idx[q]
-            sg = sign[q]
-            f0 += sg * work[k, 0]
-            f1 += sg * work[k, 1]
-            f2 += sg * work[k, 2]
-            kg += work[k, 3]
-        forces[g, 0] = f0
-        forces[g, 1] = f1
-        forces[g, 2] = f2
-        stiffness[g] = kg
+    ngchunk = (n + GRAIN_CHUNK - 1) // GRAIN_CHUNK
+    for c in prange(ngchunk):
+        for g in range(c * GRAIN_CHUNK, min(n, (c + 1) * GRAIN_CHUNK)):
+            f0 = 0.0
+            f1 = 0.0
+            f2 = 0.0
+            kg = 0.0
+            for q in range(ptr[g], ptr[g + 1]):
+                k = idx[q]
+                sg = sign[q]
+                f0 += sg * work[k, 0]
+                f1 += sg * work[k, 1]
+                f2 += sg * work[k, 2]
+                kg += work[k, 3]
+            forces[g, 0] = f0
+            forces[g, 1] = f1
+            forces[g, 2] = f2
+            stiffness[g] = kg
     return energy, int(contacts), fsum, bulk
 
 

@@ -79,14 +79,16 @@ class BoundHarmonicSpheres(BoundPotential):
     def evaluate_lattice(self, fractional, orientations, cell, pair_i, pair_j, pair_shift,
                          gradient) -> Evaluation:
         """One compiled call (:func:`~granular.kernels.spheres.harmonic_lattice`): the same
-        numbers as the default, shared among threads inside ``threads(n > 1)``
-        (:func:`~granular.kernels.spheres.harmonic_lattice_parallel`, the same bits)."""
+        numbers as the default; inside ``threads(n > 1)`` and from
+        :data:`granular.kernels.pairs.PARALLEL_MIN_PAIRS` pairs (off by default) shared among
+        threads (:func:`~granular.kernels.spheres.harmonic_lattice_parallel`, the same bits)."""
         k = _kernels()
         if fractional.shape[0] < 2:   # BLAS takes another path for one row; keep its numbers
             return super().evaluate_lattice(fractional, orientations, cell, pair_i, pair_j, pair_shift,
                                             gradient)
         eps = self.potential.params.epsilon
-        if k.active_threads() > 1 and len(pair_i) >= k.pairs.PARALLEL_MIN_PAIRS:
+        least = k.pairs.PARALLEL_MIN_PAIRS
+        if least is not None and len(pair_i) >= least and k.active_threads() > 1:
             out = k.spheres.harmonic_lattice_parallel(fractional, self.diameters, cell, pair_i, pair_j,
                                                       pair_shift, eps, gradient,
                                                       *self._parallel_buffers(pair_i, pair_j))
