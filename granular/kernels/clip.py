@@ -897,7 +897,7 @@ def pair_clip_results(voff, foff, offsets, goff, gvmap, gnbr, gflab, sp_radius, 
 @jit
 def overlap_pair_loop(voff, verts, foff, normals, offsets, goff, gvmap, gnbr, gflab,
                       sp_volume, sp_radius, species, positions, orientations, cell,
-                      pair_i, pair_j, pair_shift, modulus):
+                      pair_i, pair_j, pair_shift, modulus, per_pair=True):
     """Overlap-volume energy ``U = Σ_k 0.25 Y V_k²/V_p`` and its derivatives over a pair list.
 
     For each pair: separation ``d = r_j − r_i + h n``; bounding-sphere check on
@@ -923,6 +923,9 @@ def overlap_pair_loop(voff, verts, foff, normals, offsets, goff, gvmap, gnbr, gf
         Integer image vectors ``n``.
     modulus : float
         ``Y``.
+    per_pair : bool
+        Fill ``pair_volume`` and ``pair_force`` (``False``: they are empty; an evaluation
+        that needs only the sums does not allocate and zero ``4 M`` numbers).
 
     Returns
     -------
@@ -968,8 +971,9 @@ def overlap_pair_loop(voff, verts, foff, normals, offsets, goff, gvmap, gnbr, gf
     forces = np.zeros((n, 3))
     torques = np.zeros((n, 3))
     virial = np.zeros((3, 3))
-    pair_volume = np.zeros(m)
-    pair_force = np.zeros((m, 3))
+    mp = m if per_pair else 0
+    pair_volume = np.zeros(mp)
+    pair_force = np.zeros((mp, 3))
     stiffness = np.zeros(n)
     energy = 0.0
     ncont = 0
@@ -1020,10 +1024,11 @@ def overlap_pair_loop(voff, verts, foff, normals, offsets, goff, gvmap, gnbr, gf
         # torques −c ∂V/∂ω about each centroid (x − c·r and x + (−c)·r are the same IEEE number)
         add_pair_torques(torques, i, j, -c * res[7], -c * res[8], -c * res[9],
                          -c * res[10], -c * res[11], -c * res[12])
-        pair_volume[k] = vol
-        pair_force[k, 0] = fx
-        pair_force[k, 1] = fy
-        pair_force[k, 2] = fz
+        if per_pair:
+            pair_volume[k] = vol
+            pair_force[k, 0] = fx
+            pair_force[k, 1] = fy
+            pair_force[k, 2] = fz
         ncont += 1
         fsum += np.sqrt(fx * fx + fy * fy + fz * fz)
         # Gauss-Newton normal stiffness ½ Y |∂V/∂t|² / V_p (for the preconditioner only)
@@ -1037,7 +1042,7 @@ def overlap_pair_loop(voff, verts, foff, normals, offsets, goff, gvmap, gnbr, gf
 @jit
 def overlap_pair_loop_parallel(voff, verts, foff, normals, offsets, goff, gvmap, gnbr, gflab,
                                sp_volume, sp_radius, species, positions, orientations, cell,
-                               pair_i, pair_j, pair_shift, modulus, res, status):
+                               pair_i, pair_j, pair_shift, modulus, res, status, per_pair=True):
     """:func:`overlap_pair_loop` with the rotations and the narrow phase shared among numba's threads.
 
     The per-pair results are computed in parallel (:func:`pair_clip_results`) and
@@ -1057,11 +1062,12 @@ def overlap_pair_loop_parallel(voff, verts, foff, normals, offsets, goff, gvmap,
     pair_clip_results(voff, foff, offsets, goff, gvmap, gnbr, gflab, sp_radius, species, positions,
                       cell, pair_i, pair_j, pair_shift, rv, rn, species_inradius(foff, offsets), res, status)
     return _accumulate(sp_volume, species, positions, cell, pair_i, pair_j, pair_shift, modulus,
-                       res, status)
+                       res, status, per_pair)
 
 
 @jit(inline=True)
-def _accumulate(sp_volume, species, positions, cell, pair_i, pair_j, pair_shift, modulus, res, status):
+def _accumulate(sp_volume, species, positions, cell, pair_i, pair_j, pair_shift, modulus, res, status,
+                per_pair):
     """Energy, forces, torques, virial and stiffness from the per-pair results, in pair order."""
     n = positions.shape[0]
     m = pair_i.shape[0]
@@ -1069,8 +1075,9 @@ def _accumulate(sp_volume, species, positions, cell, pair_i, pair_j, pair_shift,
     forces = np.zeros((n, 3))
     torques = np.zeros((n, 3))
     virial = np.zeros((3, 3))
-    pair_volume = np.zeros(m)
-    pair_force = np.zeros((m, 3))
+    mp = m if per_pair else 0
+    pair_volume = np.zeros(mp)
+    pair_force = np.zeros((mp, 3))
     stiffness = np.zeros(n)
     energy = 0.0
     ncont = 0
@@ -1106,10 +1113,11 @@ def _accumulate(sp_volume, species, positions, cell, pair_i, pair_j, pair_shift,
         # torques −c ∂V/∂ω about each centroid (x − c·r and x + (−c)·r are the same IEEE number)
         add_pair_torques(torques, i, j, -c * res[k, 4], -c * res[k, 5], -c * res[k, 6],
                          -c * res[k, 7], -c * res[k, 8], -c * res[k, 9])
-        pair_volume[k] = vol
-        pair_force[k, 0] = fx
-        pair_force[k, 1] = fy
-        pair_force[k, 2] = fz
+        if per_pair:
+            pair_volume[k] = vol
+            pair_force[k, 0] = fx
+            pair_force[k, 1] = fy
+            pair_force[k, 2] = fz
         ncont += 1
         fsum += np.sqrt(fx * fx + fy * fy + fz * fz)
         # Gauss-Newton normal stiffness ½ Y |∂V/∂t|² / V_p (for the preconditioner only)

@@ -57,7 +57,7 @@ class BoundOverlapVolume(BoundPotential):
             work.status = np.empty(res.shape[0], dtype=np.int8)
         return res, work.status
 
-    def _run(self, positions, orientations, cell, pair_i, pair_j, pair_shift):
+    def _run(self, positions, orientations, cell, pair_i, pair_j, pair_shift, per_pair=True):
         from .._numba import active_threads
         from ..kernels.clip import PARALLEL_MIN_PAIRS, overlap_pair_loop, overlap_pair_loop_parallel
 
@@ -78,15 +78,15 @@ class BoundOverlapVolume(BoundPotential):
                 np.ascontiguousarray(pair_j, dtype=np.int64),
                 np.ascontiguousarray(pair_shift, dtype=np.float64),
                 float(self.potential.params.modulus))
-        out = (overlap_pair_loop_parallel(*args, *self._buffers(len(pair_i))) if parallel
-               else overlap_pair_loop(*args))
+        out = (overlap_pair_loop_parallel(*args, *self._buffers(len(pair_i)), per_pair) if parallel
+               else overlap_pair_loop(*args, per_pair))
         if out[8] != 0:
             raise RuntimeError(f"clip work buffers overflowed for {out[8]} pairs (please report)")
         return out
 
     def evaluate(self, positions, orientations, cell, pair_i, pair_j, pair_shift) -> Evaluation:
         e, forces, torques, virial, nc, fsum, _, _, _, stiffness, bulk = self._run(
-            positions, orientations, cell, pair_i, pair_j, pair_shift)
+            positions, orientations, cell, pair_i, pair_j, pair_shift, per_pair=False)
         # stiffness: Σ over each grain's contacts of the Gauss-Newton normal stiffness
         # ½ Y |∂V/∂t|² / V_p; bulk: Σ_k k_k |d_k|² (both for the preconditioner only).
         return Evaluation(float(e), forces, torques, virial, int(nc), float(fsum), stiffness, float(bulk))
