@@ -208,3 +208,23 @@ def test_geometry_refuses_a_non_finite_metric():
     g[0, 1] = g[1, 0] = np.nan
     assert cell3.geometry(g)[3] == -1.0
     assert cell3.geometry(np.eye(3) * 4.0)[3] == 8.0
+
+
+def test_polyhedron_evaluation_without_per_pair_arrays_has_the_same_sums():
+    """``per_pair=False`` (what an evaluation asks for) leaves the pair arrays empty and every
+    other output bit for bit as with them, on the serial and the parallel loop."""
+    from granular.kernels import clip
+    from test_threads import _scene
+
+    args, _ = _scene(n=150)
+    full = clip.overlap_pair_loop(*args)
+    lean = clip.overlap_pair_loop(*args, False)
+    assert full[4] > 20 and len(full[6]) == len(args[15]) and len(lean[6]) == 0 and lean[7].shape == (0, 3)
+    keep = (0, 1, 2, 3, 4, 5, 8, 9, 10)
+    assert [np.asarray(full[k]).tobytes() for k in keep] == [np.asarray(lean[k]).tobytes() for k in keep]
+    m = len(args[15])
+    res, status = np.empty((m, clip.PAIR_RESULT_SIZE)), np.empty(m, dtype=np.int8)
+    with threads(1):
+        par = clip.overlap_pair_loop_parallel(*args, res, status, False)
+    assert [np.asarray(full[k]).tobytes() for k in keep] == [np.asarray(par[k]).tobytes() for k in keep]
+    assert len(par[6]) == 0
