@@ -16,6 +16,15 @@ def all_finite(a):
 
 
 @jit
+def all_positive_finite(a):
+    """Whether every entry of the 1-d array ``a`` is finite and > 0."""
+    for k in range(a.shape[0]):
+        if not (np.isfinite(a[k]) and a[k] > 0.0):
+            return False
+    return True
+
+
+@jit
 def same_vector(a, b):
     """``np.array_equal(a, b)`` for two 1-d float64 arrays, stopping at the first difference."""
     if a.shape[0] != b.shape[0]:

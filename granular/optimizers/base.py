@@ -213,15 +213,19 @@ def evaluate(problem: Problem, x: np.ndarray) -> tuple[float, np.ndarray, bool]:
     return f, g, finite
 
 
-_all_finite_kernel = None  # granular.kernels.vector.all_finite, imported on first use
+_vector_kernels = None  # granular.kernels.vector, imported on first use (validation stays light)
+
+
+def _vector():
+    global _vector_kernels
+    if _vector_kernels is None:
+        from ..kernels import vector
+        _vector_kernels = vector
+    return _vector_kernels
 
 
 def _all_finite(a: np.ndarray) -> bool:
-    global _all_finite_kernel
-    if _all_finite_kernel is None:
-        from ..kernels.vector import all_finite
-        _all_finite_kernel = all_finite
-    return bool(_all_finite_kernel(a))
+    return bool(_vector().all_finite(a))
 
 
 def preconditioner(problem: Problem, x: np.ndarray, use: bool) -> np.ndarray:
@@ -229,7 +233,7 @@ def preconditioner(problem: Problem, x: np.ndarray, use: bool) -> np.ndarray:
     if not use:
         return np.ones_like(x)
     D = np.asarray(problem.preconditioner(x), dtype=np.float64)
-    if D.shape != x.shape or not np.isfinite(D).all() or not (D > 0).all():
+    if D.shape != x.shape or not _vector().all_positive_finite(D.ravel()):
         raise ValueError("problem.preconditioner(x) must be finite and positive, shape (n,)")
     return D
 
