@@ -334,17 +334,20 @@ class Run:
             state = hdf5.read_state(self.out, shapes=sim.shapes)
             checkpoint = ck
         else:
-            state = sim.initial_state()
+            state = None  # the first stage's start (a protocol's seeded start, or the spec's)
         self.t_start = time.perf_counter() - rec.totals.wall
         stopped = None
         try:
             for k in range(start_stage, len(self.stages)):
                 stage = sim.protocol.resolve(k, self.stages[k], rec.stages)
+                mid_stage = checkpoint is not None and int(checkpoint["stage"]) == k and "x" in checkpoint
+                if state is None or (stage.start is not None and not mid_stage):
+                    state = sim.initial_state(stage.start)  # the first stage, or a search's next start
                 problem = sim.problem(state, stage.pressure, stage.deviatoric, stage.cell)
                 x0, opt_state = problem.x0, None
                 self.base_iterations = rec.totals.iterations
                 self.base_evaluations = rec.totals.evaluations
-                if checkpoint is not None and int(checkpoint["stage"]) == k and "x" in checkpoint:
+                if mid_stage:
                     problem.restore(checkpoint["problem"])
                     x0 = np.asarray(checkpoint["x"], dtype=float)
                     if x0.shape != problem.x0.shape:
@@ -472,9 +475,11 @@ class Run:
         state = problem.caller_state(result.x)
         previous = rec.stage_state(len(rec.stages) - 1, state)
         measures = sim.protocol.stage_measures(previous, state) if previous is not None else None
-        scalars = None
+        scalars = {}
         if sim.protocol.analyses_every_stage and sim.analyses:
             scalars = analysis_scalars(run_analyses(sim, state, stage)[0])  # a failing one: reported at the end
+        if stage.analyses:  # the protocol's own (a search's overlap-free density); a failing one: absent
+            scalars.update(analysis_scalars(run_analyses(sim, state, stage, sim.stage_analyses(stage.analyses))[0]))
         rec.add_stage(stage_result(problem, result.x, result, label=stage.label,
                                    deviatoric_ext=stage.deviatoric, measures=measures,
                                    analysis=scalars, message=message), state)
@@ -496,14 +501,19 @@ class Run:
         done = rec.stages
         converged = bool(done) and all(d.converged for d in done)
         outcome = stopped if stopped else ("completed" if converged else "not converged")
+        # the final state: the last stage's, or the one the protocol picks (a search's best)
+        k_final = sim.protocol.final_stage(done) if done else None
+        if k_final is None or k_final == len(done) - 1:
+            k_final = max(len(done) - 1, 0)
+        else:
+            state = rec.stage_state(int(k_final), state)
         summary = run_summary(len(sim.species), self.spec, done, rec.totals,
                               time.perf_counter() - self.t_start, protocol=sim.protocol.summarize(done),
-                              outcome=outcome, stopped=bool(stopped))
+                              outcome=outcome, stopped=bool(stopped), final=k_final)
         if self.file is not None:
             self.file.save(rec, state, summary, complete=True)
         # the analyses see the stress of the stage that produced the final state
-        k_last = max(len(done) - 1, 0)
-        last_stage = sim.protocol.resolve(k_last, self.stages[k_last], done[:k_last])
+        last_stage = sim.protocol.resolve(k_final, self.stages[k_final], done[:k_final])
         analysis, errors = run_analyses(sim, state, last_stage)
         if self.file is not None and analysis:
             self.file.save(rec, state, summary, complete=True, analysis=analysis)
@@ -513,16 +523,18 @@ class Run:
         return result
 
 
-def run_analyses(sim, state, stage) -> tuple[dict, dict]:
-    """The spec's analyses of ``state`` under ``stage``'s stress, each on its own:
-    ``(results by kind, error message by kind)`` - one that raises does not stop the others."""
+def run_analyses(sim, state, stage, analyses=None) -> tuple[dict, dict]:
+    """The spec's analyses (or ``analyses``) of ``state`` under ``stage``'s stress, each on
+    its own: ``(results by kind, error message by kind)`` - one that raises does not stop the
+    others."""
     from .analyses.base import AnalysisInput
 
-    if not sim.analyses:
+    analyses = sim.analyses if analyses is None else analyses
+    if not analyses:
         return {}, {}
     data = AnalysisInput(state, sim.evaluator, stage.pressure, np.asarray(stage.deviatoric))
     results, errors = {}, {}
-    for a in sim.analyses:
+    for a in analyses:
         try:
             results[a.kind] = a.compute(data)
         except (ValueError, ArithmeticError, IndexError, KeyError, NotImplementedError, MemoryError) as exc:

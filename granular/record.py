@@ -104,10 +104,10 @@ _FROM_LAST_STAGE = tuple(k for k in RunSummary.model_fields if k in StageResult.
 
 def run_summary(n_grains: int, spec, done: list[StageResult], totals: Totals, elapsed: float,
                 protocol: ProtocolSummary | None = None, outcome: str | None = None,
-                stopped: bool = False) -> RunSummary:
-    """The :class:`RunSummary` of the stages ``done`` (the last stage's figures, the totals,
-    the protocol's figures and the outcome)."""
-    last = done[-1] if done else None
+                stopped: bool = False, final: int | None = None) -> RunSummary:
+    """The :class:`RunSummary` of the stages ``done`` (the figures of the stage ``final``,
+    by default the last, the totals, the protocol's figures and the outcome)."""
+    last = (done[-1] if final is None else done[final]) if done else None
     if last is not None:
         s = {k: getattr(last, k) for k in _FROM_LAST_STAGE}
     else:

@@ -39,12 +39,14 @@ class Simulation:
         self.optimizer = registry.create("optimizers", spec.optimizer)
         self.broad_phase = registry.create("broadphases", spec.broad_phase)
         self.protocol = registry.create("protocols", spec.protocol)
+        self.protocol.seed = spec.seed
         self.analyses = [registry.create("analyses", a) for a in spec.analyses]
         self.species = np.repeat(np.arange(len(spec.grains)), [g.count for g in spec.grains])
         #: The potential bound once to the run's shapes and species (immutable, shared by
         #: every stage, summary and analysis).
         self.evaluator = self.potential.bind(self.shapes, self.species)
         self._stage_cells: dict[str, object] = {}
+        self._stage_analyses: dict[str, object] = {}
 
     # -- provenance ---------------------------------------------------------
     def provenance(self) -> dict:
@@ -64,8 +66,17 @@ class Simulation:
                 "scipy": scipy.__version__, "numba": numba.__version__, "plugins": plugins}
 
     # -- states --------------------------------------------------------------
-    def initial_state(self) -> State:
-        """The seeded start the spec asks for."""
+    def initial_state(self, start: int | None = None) -> State:
+        """The seeded start the spec asks for.
+
+        Parameters
+        ----------
+        start : int, optional
+            Draw start number ``start`` of a protocol with several starts: the random
+            initial state with the seed ``spec.seed + start`` (``None`` or 0: the spec's
+            own seed).  A start from a file is the same for every ``start``; a spec that
+            asks for several is refused when it is read (``Protocol.random_starts``).
+        """
         init = self.spec.initial
         if isinstance(init, FileStart):
             if init.format == "gsd":
@@ -86,7 +97,7 @@ class Simulation:
             state.shapes = list(self.shapes)
             state.species = self.species.copy()
             return state
-        rng = np.random.default_rng(self.spec.seed)
+        rng = np.random.default_rng(self.spec.seed + (start or 0))
         n = len(self.species)
         vol = float(sum(self.shapes[k].volume for k in self.species))
         L = (vol / init.density) ** (1.0 / 3.0)
@@ -99,6 +110,19 @@ class Simulation:
             q = np.tile([1.0, 0.0, 0.0, 0.0], (n, 1))
             q[oriented] = random_quaternions(rng, int(oriented.sum()))
         return State(np.eye(3) * L, frac, q, self.species.copy(), list(self.shapes))
+
+    def stage_analyses(self, entries) -> list:
+        """The analysis objects of a stage's ``analyses`` entries (built once per run)."""
+        import json
+
+        out = []
+        for entry in entries:
+            key = json.dumps(entry, sort_keys=True)
+            a = self._stage_analyses.get(key)
+            if a is None:
+                a = self._stage_analyses[key] = registry.create("analyses", entry)
+            out.append(a)
+        return out
 
     def problem(self, state: State, pressure: float, deviatoric, cell: dict | None = None) -> EnthalpyProblem:
         """The enthalpy problem of one stage (``cell``: a cell entry overriding the spec's)."""

@@ -220,6 +220,12 @@ class RunSpec(Strict):
         if bad:
             raise ValueError(f"potential: {self.potential['kind']!r} cannot act between grains of "
                              f"kind {sorted(set(bad))}")
+        if isinstance(self.initial, FileStart):
+            starts = registry.create("protocols", self.protocol).random_starts
+            if starts > 1:
+                raise ValueError(f"initial: protocol {self.protocol['kind']!r} draws {starts} seeded "
+                                 "starts, but a start from a file is the same every time; use the "
+                                 "random initial state")
         return self
 
     @property

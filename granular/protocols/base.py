@@ -35,6 +35,14 @@ class Stage:
     deviatoric: np.ndarray = field(default_factory=lambda: np.zeros((3, 3)))
     #: Cell strategy entry for this stage (``None``: the spec's cell).
     cell: dict | None = None
+    #: Begin this stage from a fresh seeded start instead of the previous stage's final
+    #: state: the spec's random initial state drawn with the seed ``spec.seed + start``
+    #: (``None``: go on from the previous stage; the first stage always starts from the
+    #: spec's initial state, with the seed ``spec.seed + start`` where ``start`` is set).
+    start: int | None = None
+    #: Analysis entries (``{"kind": ..., **params}``) run on this stage's final state; their
+    #: scalars join the stage result's ``analysis`` figures (``"kind.figure"``).
+    analyses: tuple = ()
 
 
 class Protocol(Plugin, ABC):
@@ -56,6 +64,9 @@ class Protocol(Plugin, ABC):
     def stages(self, pressure: float, deviatoric: np.ndarray) -> list[Stage]:
         """The schedule, given the spec's external stress."""
 
+    #: The spec's seed, set when the run is built (``Simulation``): a protocol whose stages
+    #: draw seeded starts (``Stage.start``) reports the seed of each as ``seed + start``.
+    seed: int | None = None
     #: Run the spec's analyses after every stage (their scalars join the stage summary).
     analyses_every_stage: bool = False
     #: CPU cost of a stage after the first relative to the first (for sweep estimates).
@@ -80,3 +91,15 @@ class Protocol(Plugin, ABC):
     def should_stop(self, stage_results: list) -> str | None:
         """A reason to end the schedule early (e.g. the packing flowed), or ``None``."""
         return None
+
+    def final_stage(self, stage_results: list) -> int | None:
+        """The index of the stage whose final state is the run's final state (the state the
+        run file stores, and whose figures are the run summary's), given the stage results;
+        default ``None``: the last stage run.  A search over several starts returns its best."""
+        return None
+
+    @property
+    def random_starts(self) -> int:
+        """How many different seeded starts the schedule draws (stages with ``start`` set);
+        more than one needs the spec's random initial state."""
+        return 1
