@@ -109,7 +109,12 @@ class Simulation:
 
             q = np.tile([1.0, 0.0, 0.0, 0.0], (n, 1))
             q[oriented] = random_quaternions(rng, int(oriented.sum()))
-        return State(np.eye(3) * L, frac, q, self.species.copy(), list(self.shapes))
+        h = np.eye(3) * L
+        if init.cell_strain > 0:  # drawn last: a cubic start draws what it always drew
+            e = rng.uniform(-init.cell_strain, init.cell_strain, (3, 3))
+            h = np.eye(3) + 0.5 * (e + e.T)
+            h *= L / np.linalg.det(h) ** (1.0 / 3.0)
+        return State(h, frac, q, self.species.copy(), list(self.shapes))
 
     def stage_analyses(self, entries) -> list:
         """The analysis objects of a stage's ``analyses`` entries (built once per run)."""

@@ -128,12 +128,17 @@ class StressSpec(Strict):
 
 
 class RandomStart(_Plain):   # not Strict: "kind" is a discriminator (no before-validators)
-    """Random centroids and uniformly random orientations in a cubic cell at density φ0."""
+    """Random centroids and uniformly random orientations in a cubic cell (or a randomly
+    strained one, `cell_strain`) at density φ0."""
 
     kind: Literal["random"] = "random"
     density: float = Field(0.001, gt=0, lt=1, description="Initial packing fraction φ0.")
+    cell_strain: float = Field(0.0, ge=0, le=0.5, description="Largest entry of a random symmetric "
+                               "strain ε given to the cubic cell, h ∝ I + ε at the same φ0 (0: a "
+                               "cube).  One sphere in a cubic cell is a symmetric stationary point "
+                               "that never shears; a lattice search needs ε ≠ 0 there.")
 
-    @field_validator("density", mode="before")
+    @field_validator("density", "cell_strain", mode="before")
     @classmethod
     def _no_coercion(cls, value, info):
         return refuse_coercion(cls, value, info)
