@@ -97,7 +97,7 @@ def test_defaults_filled():
                                    **registry.load("optimizers", "lbfgs").Params().model_dump(mode="json")}
     assert dumped["broad_phase"]["kind"] == "cell-list" and "skin" in dumped["broad_phase"]
     assert dumped["protocol"] == {"kind": "hydrostatic"}
-    assert dumped["initial"] == {"kind": "random", "density": 0.001}
+    assert dumped["initial"] == {"kind": "random", "density": 0.001, "cell_strain": 0.0}
     assert dumped["stress"]["deviatoric"] == [[0.0] * 3] * 3
     assert dumped["convergence"]["force"] == 1e-8 and dumped["convergence"]["stress"] == 1e-8
     assert dumped["analyses"] == []
