@@ -167,6 +167,34 @@ def test_resume_keeps_every_finished_start(tmp_path):
     np.testing.assert_array_equal(res.state.fractional, ref.state.fractional)
 
 
+def test_resume_inside_a_fresh_start_is_bit_identical(tmp_path):
+    """Stopped during the first stage of a later start (a mid-stage checkpoint), the resumed
+    search ends bit for bit where an uninterrupted one does."""
+    from granular.loop import Checkpoints
+
+    spec = _spec(TET, count=2, starts=2, relax_steps=1, tol=1e-6)
+    ref = Simulation(spec).run()
+    out = tmp_path / "d.h5"
+    run = Run(Simulation(spec), out=out)
+    per = run.sim.protocol.stages_per_start
+    (ck_observer,) = [o for o in run.observers if isinstance(o, Checkpoints)]
+    gen = run.irun()
+    for ev in gen:
+        if ev.stage == per and ev.info.iteration == 19:
+            ck_observer.interval_s = 0.0  # the next iteration writes a checkpoint
+        if ev.stage == per and ev.info.iteration == 20:
+            break
+    gen.close()
+    from granular.io.hdf5 import read_run
+
+    ck = read_run(out)["checkpoint"]
+    assert int(ck["stage"]) == per and "x" in ck
+    res = Run(Simulation(spec), out=out, resume=True).run()
+    np.testing.assert_array_equal(res.state.fractional, ref.state.fractional)
+    assert res.summary["start_densities"] == ref.summary["start_densities"]
+    assert [s.iterations for s in res.stages] == [s.iterations for s in ref.stages]
+
+
 # --------------------------------------------------------------------------- examples, CLI
 def test_examples_are_valid_specs():
     files = sorted((EXAMPLES / "densest").glob("*.json"))
