@@ -179,8 +179,8 @@ class DensestPacking(Protocol):
         converged = sum(bool(stage_results[(i + 1) * self.stages_per_start - 1].converged)
                         for i in range(n_run))
         relax = None
-        if stage_results:
-            relax = float(stage_results[0].pressure_ext * p.relax_factor ** p.relax_steps)
+        if len(stage_results) > p.relax_steps:  # the first cycle's end, as scheduled
+            relax = float(stage_results[p.relax_steps].pressure_ext)
         out = dict(starts_run=n_run, start_densities=per_start, converged_starts=converged,
                    record_density=p.record_density, relax_pressure=relax)
         k = self.final_stage(stage_results)
