@@ -440,11 +440,20 @@ class Run:
             if rounds == MAX_REBASES:
                 sigma = problem.internal_stress(problem.x0)
                 miss = float(np.max(np.abs(sigma - stage.pressure * np.eye(3) - tau)) / stage.pressure)
-                reason = (f"σ_int ≠ σ_ext after {MAX_REBASES} re-basings of the reference cell "
-                          f"(max |σ_int − σ_ext|/p = {miss:.3g}, p_int/p = "
-                          f"{np.trace(sigma) / 3 / stage.pressure:.3g}): a packing that is not jammed "
-                          "(a gas) cannot carry shear stress; jam first at the hydrostatic stress, "
-                          "then shear it (protocol oscillatory-shear or shear-ramp)")
+                head = (f"σ_int ≠ σ_ext after {MAX_REBASES} re-basings of the reference cell "
+                        f"(max |σ_int − σ_ext|/p = {miss:.3g}, p_int/p = "
+                        f"{np.trace(sigma) / 3 / stage.pressure:.3g}): ")
+                ratio = float(np.trace(sigma) / 3 / stage.pressure)
+                if k == 0 or abs(ratio - 1.0) > 0.1:
+                    reason = head + ("a packing that is not jammed (a gas) cannot carry shear "
+                                     "stress; jam first at the hydrostatic stress, then shear it "
+                                     "(protocol oscillatory-shear or shear-ramp)")
+                else:
+                    # a shear step from the previous stage's balanced state: it strains again
+                    # after every re-basing, i.e. it does not come to rest under this stress
+                    reason = head + ("the packing does not come to rest under this shear stress "
+                                     "(it keeps straining after each re-basing: it flows, e.g. "
+                                     "crystal planes slide); a smaller stress step shows where")
                 result = replace(result, converged=False, message=reason)
                 break
             self.base_iterations = base_iterations + iterations

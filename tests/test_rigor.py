@@ -121,6 +121,22 @@ def test_sigma_int_unbalanced_after_the_rebasings_stops_with_a_clear_message(mon
     assert "σ_int ≠ σ_ext" in msg and "cannot carry shear" in msg and "jam first" in msg, msg
 
 
+def test_a_shear_step_that_stays_unbalanced_is_reported_as_flowing_not_as_a_gas(monkeypatch):
+    """A shear step from a jammed state whose balance fails names flow, not a gas (the
+    100-cube crystal of seed 5 slid at its first step of τ/p = 0.005 and was called a gas)."""
+    import granular.loop as loop
+
+    monkeypatch.setattr(loop, "MAX_REBASES", 0)   # no re-basing: the first step's O(ε τ) miss stays
+    spec = sphere_spec(16, 16, seed=3, pressure=1e-3,
+                       convergence={"force": 1e-10, "stress": 1e-10})
+    spec["protocol"] = {"kind": "shear-ramp", "max_ratio": 0.02, "steps": 2, "back": False}
+    r = granular.run(spec)
+    assert r.stages[0]["converged"]                # the jam (τ = 0) is not touched
+    msg = r.stages[1]["message"]
+    assert "σ_int ≠ σ_ext" in msg and "does not come to rest" in msg, msg
+    assert "gas" not in msg
+
+
 def test_a_run_without_deviatoric_stress_is_not_rebased(monkeypatch):
     """τ = 0 is exact in the reference-cell form: one problem per stage, as before."""
     from granular.simulation import Simulation
