@@ -279,6 +279,45 @@ class EnthalpyProblem:
             P[self.sl_cell] = 1.0 / self.cell.curvature(g, bulk, ginv=e["ginv"])
         return P
 
+    def contact_preconditioner(self, x: np.ndarray, shift: float = 0.01):
+        """The contact-network preconditioner at ``x``
+        (:class:`~granular.optimizers.precon.ContactPreconditioner`), or ``None``
+        without contacts (or where the potential reports no per-contact data).
+
+        Edge weights are the contacts' secant normal stiffnesses ``|F_k| / δ_k``
+        (``δ_k`` the contact depth: ``ε/σ²`` exactly for harmonic spheres; for a
+        face–face polyhedral contact ``½ Y |∂V/∂t|² / V_p``); a grain's diagonal is
+        its stiffness floored at a tenth of the mean (as in :meth:`preconditioner`)
+        plus ``shift`` times the mean, so the Laplacian of a packing with rattlers
+        or free clusters is positive definite.  Orientations and the cell keep the
+        diagonal of :meth:`preconditioner`.
+        """
+        from .optimizers.precon import ContactPreconditioner
+
+        e = self._evaluate(x)
+        pl = self.verlet.pairs
+        if e["ev"].n_contacts == 0 or pl is None or not len(pl):
+            return None
+        s = x[self.sl_pos].reshape(self.n, 3)
+        omega = x[self.sl_rot].reshape(self.n_rot, 3)
+        try:
+            c = self.potential.contacts(s @ e["h"].T, self.orientations(omega), e["h"],
+                                        pl.i, pl.j, pl.shift)
+        except NotImplementedError:
+            return None
+        depth = c.overlap if c.depth is None else c.depth
+        k = np.linalg.norm(c.force, axis=1)
+        ok = (c.i != c.j) & (depth > 0) & (k > 0)
+        ok &= np.isfinite(depth) & np.isfinite(k)
+        if not ok.any():
+            return None
+        i, j = c.i[ok], c.j[ok]
+        w = k[ok] / depth[ok]
+        ki = np.bincount(i, w, self.n) + np.bincount(j, w, self.n)
+        mean = float(np.mean(ki[ki > 0]))
+        diagonal = np.maximum(ki, 0.1 * mean) + float(shift) * mean
+        return ContactPreconditioner(self.n, i, j, w, diagonal, e["g"], start=self.sl_pos.start)
+
     def max_step(self, x: np.ndarray, direction: np.ndarray) -> float:
         e = self._evaluate(x)
         h, hinv = e["h"], e["hinv"]

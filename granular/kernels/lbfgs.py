@@ -48,3 +48,41 @@ def two_loop(S, Y, rho, slots, g, D):
     for i in range(n):
         r[i] = -r[i]
     return r
+
+
+@jit
+def two_loop_first(S, Y, rho, slots, g):
+    """The first loop of :func:`two_loop` for a general ``H0``: returns ``(q, a)``.
+
+    ``q = (I - ρ y sᵀ)…g`` over the pairs newest first and ``a`` (m,) the
+    coefficients the second loop needs (:func:`two_loop_second`).
+    """
+    n = g.shape[0]
+    m = slots.shape[0]
+    q = g.copy()
+    a = np.empty(m)
+    for k in range(m - 1, -1, -1):
+        j = slots[k]
+        a[k] = rho[j] * _dot(S[j], q)
+        ak = a[k]
+        Yj = Y[j]
+        for i in range(n):
+            q[i] -= ak * Yj[i]
+    return q, a
+
+
+@jit
+def two_loop_second(S, Y, rho, slots, r, a):
+    """The second loop of the recursion from ``r = H0 q``, in place; returns ``-r``."""
+    n = r.shape[0]
+    m = slots.shape[0]
+    for k in range(m):
+        j = slots[k]
+        b = rho[j] * _dot(Y[j], r)
+        c = a[k] - b
+        Sj = S[j]
+        for i in range(n):
+            r[i] += c * Sj[i]
+    for i in range(n):
+        r[i] = -r[i]
+    return r

@@ -25,9 +25,10 @@ stored pair.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any, Literal
 
 import numpy as np
-from pydantic import Field, model_validator
+from pydantic import Field, field_validator, model_validator
 
 from .base import (Optimizer, OptimizerParams, Point, Problem, StepOutcome, evaluate,
                    preconditioner)
@@ -43,9 +44,21 @@ class LBFGSParams(OptimizerParams):
     """Parameters of :class:`LBFGS`."""
 
     memory: int = Field(10, ge=1, le=1000, description="Number of (s, y) pairs kept (at most 1000).")
-    precondition: bool = Field(True, description="Use the problem's diagonal preconditioner in H0.")
+    precondition: Literal["none", "diagonal", "contacts"] = Field(
+        "diagonal",
+        description="H0's preconditioner: 'diagonal' (the problem's diagonal), 'contacts' (a "
+                    "sparse graph Laplacian of the contact network on the translational block, "
+                    "factorized every contacts_every iterations; the diagonal elsewhere) or "
+                    "'none'.  true/false (older specs) read as 'diagonal'/'none'.")
     precondition_every: int = Field(
-        1, ge=1, description="Refresh the preconditioner every this many iterations.")
+        1, ge=1, description="Refresh the diagonal preconditioner every this many iterations.")
+    contacts_every: int = Field(
+        20, ge=1, description="precondition='contacts': rebuild and factorize the contact "
+                              "preconditioner every this many iterations.")
+    contacts_shift: float = Field(
+        0.01, gt=0.0, le=1.0,
+        description="precondition='contacts': shift added to each grain's diagonal, as a "
+                    "fraction of the mean grain stiffness (makes the Laplacian definite).")
     c1: float = Field(1e-4, gt=0.0, lt=0.5, description="Sufficient-decrease (Armijo) constant.")
     c2: float = Field(0.9, gt=0.0, lt=1.0, description="Curvature (Wolfe) constant.")
     value_noise_ulps: float = Field(
@@ -58,6 +71,16 @@ class LBFGSParams(OptimizerParams):
     expand: float = Field(4.0, gt=1.0, description="Step growth factor while bracketing.")
     max_failures: int = Field(
         4, ge=1, description="Consecutive line-search failures before giving up.")
+
+    @field_validator("precondition", mode="before")
+    @classmethod
+    def _boolean_precondition(cls, v: Any) -> Any:
+        # specs written before the contacts preconditioner held a boolean
+        if v is True:
+            return "diagonal"
+        if v is False:
+            return "none"
+        return v
 
     @model_validator(mode="after")
     def _c1_below_c2(self) -> "LBFGSParams":
@@ -116,6 +139,15 @@ class _Memory:
         slots = np.array(self.order(), dtype=np.int64)
         return _two_loop(self.S, self.Y, self.rho, slots, g, D)
 
+    def direction_with(self, g: np.ndarray, H0) -> np.ndarray:
+        """``-H·g`` by the two-loop recursion with ``H0`` a callable (``H0(q)`` = ``H0·q``)."""
+        from ..kernels.lbfgs import two_loop_first, two_loop_second
+
+        slots = np.array(self.order(), dtype=np.int64)
+        q, a = two_loop_first(self.S, self.Y, self.rho, slots, g)
+        r = np.ascontiguousarray(H0(q), dtype=np.float64)
+        return two_loop_second(self.S, self.Y, self.rho, slots, r, a)
+
 
 class _Trial:
     __slots__ = ("alpha", "x", "f", "g", "dphi", "finite")
@@ -134,6 +166,8 @@ class _State:
     failures: int = 0
     D: np.ndarray | None = None
     since_D: int = 0
+    P: object | None = None   # ContactPreconditioner, or None (no contacts yet)
+    since_P: int = -1         # iterations since P was built; -1: build at the next step
 
 
 class LBFGS(Optimizer):
@@ -165,6 +199,10 @@ class LBFGS(Optimizer):
     Params = LBFGSParams
 
     def start(self, problem: Problem, point: Point) -> _State:
+        if self.params.precondition == "contacts" and not callable(
+                getattr(problem, "contact_preconditioner", None)):
+            raise ValueError("precondition='contacts' needs a problem with a contact network "
+                             f"(contact_preconditioner); {type(problem).__name__} has none")
         return _State(_Memory(self.params.memory, point.x.size))
 
     def restore(self, problem: Problem, point: Point, snapshot: dict) -> _State:
@@ -182,6 +220,12 @@ class LBFGS(Optimizer):
         st.failures = int(snapshot["failures"])
         st.since_D = int(snapshot["since_D"])
         st.D = np.array(snapshot["D"], dtype=np.float64) if "D" in snapshot else None
+        if p.precondition == "contacts":
+            from .precon import ContactPreconditioner
+
+            st.since_P = int(snapshot.get("since_P", -1))
+            if "P" in snapshot:
+                st.P = ContactPreconditioner.from_dict(snapshot["P"])
         return st
 
     def snapshot(self, st: _State) -> dict:
@@ -192,6 +236,10 @@ class LBFGS(Optimizer):
                 "since_D": st.since_D}
         if st.D is not None:
             snap["D"] = st.D.copy()
+        if self.params.precondition == "contacts":
+            snap["since_P"] = st.since_P
+            if st.P is not None:
+                snap["P"] = st.P.to_dict()
         return snap
 
     def reset(self, problem: Problem, point: Point, st: _State) -> None:
@@ -203,19 +251,28 @@ class LBFGS(Optimizer):
         mem = st.mem
         x, f, g = point.x, point.value, point.gradient
         if st.D is None or st.since_D >= p.precondition_every:
-            st.D = preconditioner(problem, x, p.precondition)
+            st.D = preconditioner(problem, x, p.precondition != "none")
             st.since_D = 0
         D = st.D
+        if p.precondition == "contacts" and (st.since_P < 0 or st.since_P >= p.contacts_every):
+            st.P = problem.contact_preconditioner(x, p.contacts_shift)
+            st.since_P = 0
+        P = st.P
+        # H0·v without the scale γ: D·v, or P⁻¹·v with the contact network
+        h0 = (lambda v: D * v) if P is None else (lambda v: P.solve(v, D))
         steepest = mem.count == 0
         if steepest:
-            d = -st.gamma * (D * g)
-        else:
+            d = -st.gamma * h0(g)
+        elif P is None:
             d = mem.direction(g, D)
+        else:
+            gamma = st.gamma
+            d = mem.direction_with(g, lambda q: gamma * h0(q))
         dphi0 = float(g @ d)
         if not (np.isfinite(dphi0) and dphi0 < 0.0):
             mem.reset()
             steepest = True
-            d = -st.gamma * (D * g)
+            d = -st.gamma * h0(g)
             dphi0 = float(g @ d)
             if not (np.isfinite(dphi0) and dphi0 < 0.0):
                 return StepOutcome.stop("zero gradient but the problem's check is not satisfied")
@@ -251,8 +308,10 @@ class LBFGS(Optimizer):
         sy = float(s @ y)
         if sy > p.curvature_eps * np.linalg.norm(s) * np.linalg.norm(y):
             mem.push(s, y, sy)
-            st.gamma = sy / float(y @ (D * y))
+            st.gamma = sy / float(y @ h0(y))
         st.since_D += 1
+        if st.since_P >= 0:
+            st.since_P += 1
         return StepOutcome.moved(xn, acc.f, acc.g)
 
     def _line_search(self, problem: Problem, x: np.ndarray, f0: float, d: np.ndarray,
