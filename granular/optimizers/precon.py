@@ -21,8 +21,10 @@ sparse triangular solve pair with three right-hand sides:
 
 The factorization is SciPy's SuperLU in symmetric mode (minimum degree on
 ``Aᵀ + A``, no pivoting: the matrix is strictly diagonally dominant, hence
-SPD).  It is serial and deterministic: the same matrix gives the same bits
-for any thread count.
+SPD); the triangular solves are numba loops over its factors
+(:mod:`granular.kernels.sparse`, several times faster than SuperLU's own at
+these sizes).  Both are serial and deterministic: the same matrix gives the
+same bits for any thread count.
 
 References
 ----------
@@ -35,6 +37,29 @@ from __future__ import annotations
 import numpy as np
 
 __all__ = ["ContactPreconditioner"]
+
+
+def _lu_solve(*args):
+    from ..kernels.sparse import lu_solve
+
+    return lu_solve(*args)
+
+
+def _factor_arrays(lu) -> tuple:
+    """CSC arrays, diagonal positions and permutations of SuperLU's factors, for
+    :func:`granular.kernels.sparse.lu_solve`."""
+    out = []
+    for F in (lu.L.tocsc(), lu.U.tocsc()):
+        F.sort_indices()
+        ptr, idx = F.indptr.astype(np.int64), F.indices.astype(np.int64)
+        col = np.repeat(np.arange(F.shape[1]), np.diff(ptr))
+        diag = np.full(F.shape[1], -1, dtype=np.int64)
+        on = np.flatnonzero(idx == col)
+        diag[col[on]] = on
+        if np.any(diag < 0):
+            raise FloatingPointError("a triangular factor lacks a diagonal entry")
+        out += [ptr, idx, np.ascontiguousarray(F.data, dtype=np.float64), diag]
+    return (*out, lu.perm_r.astype(np.int64), lu.perm_c.astype(np.int64))
 
 
 class ContactPreconditioner:
@@ -88,21 +113,23 @@ class ContactPreconditioner:
         A = coo_matrix((vals, (rows, cols)), shape=(n, n)).tocsc()
         A.sum_duplicates()
         self.matrix = A
-        self._lu = splu(A, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
-                        options=dict(SymmetricMode=True))
+        lu = splu(A, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+                  options=dict(SymmetricMode=True))
+        self._fill = int(lu.L.nnz + lu.U.nnz)
+        self._factors = _factor_arrays(lu)
         self.block = slice(self.start, self.start + 3 * n)
 
     @property
     def fill(self) -> int:
         """Non-zeros of the two triangular factors (the cost of one :meth:`solve`)."""
-        return int(self._lu.L.nnz + self._lu.U.nnz)
+        return self._fill
 
     def solve(self, v: np.ndarray, D: np.ndarray) -> np.ndarray:
         """``P⁻¹ v`` (a new array, shape ``(n,)``), ``D`` (n,) the inverse diagonal
         outside the translational block (the problem's latest diagonal preconditioner)."""
         out = D * v
         V = v[self.block].reshape(self.n_grains, 3)
-        X = self._lu.solve(np.ascontiguousarray(V)) @ self._ginv
+        X = _lu_solve(*self._factors, np.ascontiguousarray(V)) @ self._ginv
         out[self.block] = X.ravel()
         return out
 
