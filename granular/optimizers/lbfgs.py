@@ -20,7 +20,12 @@ one decides on the *directional derivative* wherever the values are noise:
 The search direction is the two-loop recursion of Liu & Nocedal (Math.
 Program. 45, 503 (1989)) with the initial inverse Hessian ``H0 = γ·D``, ``D``
 the problem's diagonal preconditioner and ``γ = sᵀy / (yᵀDy)`` from the latest
-stored pair.
+stored pair; with ``precondition="contacts"``, ``H0 = γ·P⁻¹``, ``P`` the
+problem's contact-network preconditioner
+(:class:`~granular.optimizers.precon.ContactPreconditioner`, a graph Laplacian
+of the contacts on the lattice coordinates, the diagonal elsewhere), rebuilt
+and factorized every ``contacts_every`` iterations, and ``γ = sᵀy / (yᵀP⁻¹y)``
+computed when the pair is stored.
 """
 from __future__ import annotations
 
@@ -176,7 +181,10 @@ class LBFGS(Optimizer):
     Each iteration:
 
     1. ``D = problem.preconditioner(x)`` (every ``precondition_every``
-       iterations; ones when ``precondition`` is False).
+       iterations; ones when ``precondition`` is ``"none"``).  With
+       ``"contacts"``, also ``P = problem.contact_preconditioner(x, contacts_shift)``
+       every ``contacts_every`` iterations (``None`` without contacts: ``D``
+       alone), and ``H0 = γ·P⁻¹`` below in place of ``γ·D``.
     2. Direction ``d = -H·g`` by the two-loop recursion, ``H0 = γ·D``,
        ``γ = sᵀy / (yᵀDy)`` of the latest pair.  Without pairs (start, reset)
        ``d = -γ·D·g`` with the last known ``γ`` (1 at the start).  A direction
