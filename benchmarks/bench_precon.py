@@ -6,7 +6,7 @@ diameter 1.0, half 1.4), φ0 = 0.001, p = 1e-4, to residuals 1e-8, for each size
 One JSON line per run: iterations, evaluations, CPU and wall seconds, the iteration at which
 the worst residual first fell below 1e-1, 1e-2, 1e-4, 1e-6 (from the run's history, every
 ``--history`` iterations), density φ, contact number Z (non-rattlers) and rattlers, the load.
-A last line fits ``iterations ∝ N^b`` per preconditioner (least squares on the log of the
+Then a markdown table of means ± s.d. over seeds, and a last line fits ``iterations ∝ N^b`` per preconditioner (least squares on the log of the
 mean over seeds), when there are two sizes or more.
 
 Usage::
@@ -57,6 +57,23 @@ def milestones(history: dict) -> dict:
     return out
 
 
+def summarize(rows: list) -> str:
+    """A markdown table: per size and preconditioner, mean ± sample s.d. over seeds."""
+    out = ["| N | precondition | seeds | iterations | CPU s | φ | Z (non-rattlers) |",
+           "|---|---|---|---|---|---|---|"]
+    keys = sorted({(r["n"], r["precondition"]) for r in rows})
+    for n, prec in keys:
+        sel = [r for r in rows if r["n"] == n and r["precondition"] == prec]
+
+        def ms(k, fmt):
+            v = np.array([r[k] for r in sel], dtype=float)
+            sd = v.std(ddof=1) if len(v) > 1 else float("nan")
+            return f"{v.mean():{fmt}} ± {sd:{fmt}}"
+        out.append(f"| {n} | {prec} | {len(sel)} | {ms('iterations', '.0f')} | {ms('cpu_s', '.1f')} | "
+                   f"{ms('density', '.4f')} | {ms('z', '.3f')} |")
+    return "\n".join(out)
+
+
 def main():
     import granular
     from granular.spec import RunSpec
@@ -85,6 +102,7 @@ def main():
         w["convergence"]["max_iterations"] = 200
         granular.run(RunSpec.from_data(w))
     iters: dict = {}
+    rows: list = []
     for n in args.sizes:
         for seed in args.seeds:
             for prec in args.precondition:
@@ -96,6 +114,8 @@ def main():
                 wall, cpu = time.perf_counter() - w0, time.process_time() - c0
                 s = r.summary
                 iters.setdefault(prec, {}).setdefault(n, []).append(s["iterations"])
+                rows.append(dict(n=n, precondition=prec, iterations=s["iterations"],
+                                 cpu_s=cpu, density=s["density"], z=s["contact_number"]))
                 print(json.dumps(dict(
                     n=n, seed=seed, precondition=prec, options=options,
                     iterations=s["iterations"], evaluations=s["evaluations"],
@@ -103,6 +123,7 @@ def main():
                     first_below=milestones(r.history), density=s["density"],
                     z=s["contact_number"], rattlers=s["n_rattlers"],
                     load=[round(l0, 2), round(os.getloadavg()[0], 2)])), flush=True)
+    print(summarize(rows))
     for prec, by_n in iters.items():
         if len(by_n) >= 2:
             ns = np.array(sorted(by_n), dtype=float)
