@@ -62,7 +62,13 @@ class Check:
 
 @runtime_checkable
 class Problem(Protocol):
-    """What an optimizer sees: a smooth function of one flat vector."""
+    """What an optimizer sees: a smooth function of one flat vector.
+
+    Optional, outside the protocol: ``contact_preconditioner(x, shift)`` returns a
+    :class:`~granular.optimizers.precon.ContactPreconditioner` (a sparse SPD
+    matrix of the problem's contact network) or ``None``; L-BFGS with
+    ``precondition="contacts"`` needs it.
+    """
 
     def value_and_gradient(self, x: np.ndarray) -> tuple[float, np.ndarray]:
         """Value ``f(x)`` and gradient ``∂f/∂x`` (same shape as ``x``)."""
