@@ -575,8 +575,19 @@ def test_failing_sweep_point_is_one_line_and_not_retried(tmp_path):
     sweep = write_json(tmp_path / "sweep.json", {"base": spheres(), "axes": {"seed": [1]},
                                                  "mode": "points", "points": [
                                                      {"initial": {"kind": "file", "path": str(tmp_path / "missing.h5")}}]})
-    proc = subprocess.run(granular_cmd("sweep", sweep, "--out", tmp_path / "out", "--quiet", "--workers", "1"),
-                          capture_output=True, text=True, timeout=300)
+    import socket
+
+    other = socket.socket()   # another cluster's dashboard port: no warning for it either
+    try:
+        other.bind(("127.0.0.1", 8787))
+        other.listen()
+    except OSError:
+        pass                  # held already
+    try:
+        proc = subprocess.run(granular_cmd("sweep", sweep, "--out", tmp_path / "out", "--quiet", "--workers", "1"),
+                              capture_output=True, text=True, timeout=300)
+    finally:
+        other.close()
     assert proc.returncode == 1, proc.stderr
     lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
     assert "Traceback" not in proc.stderr

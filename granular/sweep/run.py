@@ -316,7 +316,9 @@ def _write_csv(path: Path, rows: list[dict], columns: list[str]) -> None:
 # --------------------------------------------------------------------------- clusters
 def local_cluster(workers: int | None = None, **kwargs):
     """A ``distributed.LocalCluster`` for sweeps: ``workers`` single-threaded worker
-    processes (default: one per core), numba/BLAS threads pinned to 1, no dashboard."""
+    processes (default: one per core), numba/BLAS threads pinned to 1, the dashboard on a
+    free port (at distributed's fixed 8787 a second cluster on the machine — another sweep —
+    warns on stderr)."""
     import logging
 
     import dask.system
@@ -324,7 +326,7 @@ def local_cluster(workers: int | None = None, **kwargs):
 
     n = int(workers or dask.system.CPU_COUNT or 1)
     opts = dict(n_workers=n, threads_per_worker=1, processes=True, env=dict(WORKER_ENV),
-                dashboard_address=None, silence_logs=logging.ERROR)
+                dashboard_address=":0", silence_logs=logging.ERROR)
     opts.update(kwargs)
     return LocalCluster(**opts)
 
