@@ -474,16 +474,17 @@ def test_interrupt_exits_130(monkeypatch, capsys):
 
 @pytest.mark.parametrize("delay", [2.0, 4.0])
 def test_ctrl_c_during_a_polyhedron_run(tmp_path, delay):
+    # a run of minutes (400 grains to 1e-12 from φ0 = 0.001), so the interrupt always lands
+    # inside it: at 2 s during start-up or compilation, at 4 s in the minimization
     spec = write_json(tmp_path / "s.json", {"seed": 3, "grains": [{"shape": {"kind": "octahedral", "s": 0.5},
-                                                                    "count": 100}], "stress": {"pressure": 1e-3}})
+                                                                    "count": 400}], "stress": {"pressure": 1e-5},
+                                            "convergence": {"force": 1e-12, "stress": 1e-12}})
     proc = subprocess.Popen(granular_cmd("run", spec, "--out", tmp_path / "r.h5", "--quiet"),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     time.sleep(delay)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=120)
-    if proc.returncode in (0, 1):
-        pytest.skip("the run finished before the interrupt")
     assert proc.returncode == 130, err
     assert "Traceback" not in err and "SystemError" not in err and "interrupted" in err
 
