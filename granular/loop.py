@@ -498,7 +498,8 @@ class Run:
     def partial_summary(self):
         """The summary of the stages so far (what a checkpoint stores)."""
         return run_summary(len(self.sim.species), self.spec, self.record.stages, self.record.totals,
-                           time.perf_counter() - self.t_start)
+                           time.perf_counter() - self.t_start,
+                           warn_thin_cell=not self.sim.protocol.self_images)
 
     def _finish_run(self, state, stopped) -> RunResult:
         """The run's result.  The minimized state and the summary are stored first (a
@@ -518,7 +519,8 @@ class Run:
             state = rec.stage_state(int(k_final), state)
         summary = run_summary(len(sim.species), self.spec, done, rec.totals,
                               time.perf_counter() - self.t_start, protocol=sim.protocol.summarize(done),
-                              outcome=outcome, stopped=bool(stopped), final=k_final)
+                              outcome=outcome, stopped=bool(stopped), final=k_final,
+                              warn_thin_cell=not sim.protocol.self_images)
         if self.file is not None:
             self.file.save(rec, state, summary, complete=True)
         # the analyses see the stress of the stage that produced the final state

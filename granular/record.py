@@ -104,9 +104,11 @@ _FROM_LAST_STAGE = tuple(k for k in RunSummary.model_fields if k in StageResult.
 
 def run_summary(n_grains: int, spec, done: list[StageResult], totals: Totals, elapsed: float,
                 protocol: ProtocolSummary | None = None, outcome: str | None = None,
-                stopped: bool = False, final: int | None = None) -> RunSummary:
+                stopped: bool = False, final: int | None = None,
+                warn_thin_cell: bool = True) -> RunSummary:
     """The :class:`RunSummary` of the stages ``done`` (the figures of the stage ``final``,
-    by default the last, the totals, the protocol's figures and the outcome)."""
+    by default the last, the totals, the protocol's figures and the outcome; a cell thinner
+    than a grain's interaction diameter is warned about unless ``warn_thin_cell`` is False)."""
     last = (done[-1] if final is None else done[final]) if done else None
     if last is not None:
         s = {k: getattr(last, k) for k in _FROM_LAST_STAGE}
@@ -117,7 +119,7 @@ def run_summary(n_grains: int, spec, done: list[StageResult], totals: Totals, el
              evaluations=int(totals.evaluations), wall_time_s=float(elapsed),
              converged=bool(done) and all(d.converged for d in done) and not stopped,
              stages=len(done), outcome=outcome)
-    if last is not None and last.cell_width_ratio < 1.0:
+    if warn_thin_cell and last is not None and last.cell_width_ratio < 1.0:
         s["warning"] = (f"the cell's thinnest width is {last.cell_width_ratio:.2f} × the largest "
                         "grain's interaction diameter: a grain can touch its own periodic images, "
                         "so the packing describes a periodic film, not bulk; use more grains")

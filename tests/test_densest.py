@@ -105,6 +105,8 @@ def test_one_tetrahedron_per_cell_finds_the_best_lattice():
     s = Simulation(_spec(TET, starts=2, relax_steps=8, tol=1e-6, record_density=18 / 49)).run().summary
     assert 18 / 49 * (1 - 1e-6) < s["best_density_overlap_free"] <= 18 / 49 * (1 + 1e-9)
     assert s["starts_within_half_percent_of_record"] == 1.0
+    # one grain per cell touches its own images by design: no "periodic film" warning
+    assert s["cell_width_ratio"] < 1.0 and "warning" not in s
 
 
 # --------------------------------------------------------------------------- best of the starts

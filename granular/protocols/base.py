@@ -71,6 +71,9 @@ class Protocol(Plugin, ABC):
     analyses_every_stage: bool = False
     #: CPU cost of a stage after the first relative to the first (for sweep estimates).
     stage_cost: float = 1.0
+    #: The protocol looks for packings whose grains touch their own periodic images on
+    #: purpose (lattice packings, a few grains per cell): no "periodic film" warning.
+    self_images: bool = False
 
     def summarize(self, stage_results: list) -> ProtocolSummary:
         """Protocol-level figures from the stage results (default: none)."""

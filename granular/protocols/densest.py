@@ -117,6 +117,8 @@ class DensestPacking(Protocol):
          "protocol": {"kind": "densest-packing", "starts": 8, "record_density": 0.856347}}
     """
 
+    self_images = True  # lattice packings touch their own images: no periodic-film warning
+
     Params = DensestParams
     Summary = DensestSummary
 
