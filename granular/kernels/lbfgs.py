@@ -12,45 +12,6 @@ def _dot(a, b):
 
 
 @jit
-def two_loop(S, Y, rho, slots, g, D):
-    """``-H g`` with ``H0 = γ D``, ``γ = sᵀy/(yᵀDy)`` of the latest pair.
-
-    ``S, Y`` (m, n) hold pairs in the circular ``slots`` order (oldest first).
-    Operation order matches the textbook recursion.
-    """
-    n = g.shape[0]
-    m = slots.shape[0]
-    q = g.copy()
-    a = np.empty(m)
-    for k in range(m - 1, -1, -1):
-        j = slots[k]
-        a[k] = rho[j] * _dot(S[j], q)
-        ak = a[k]
-        Yj = Y[j]
-        for i in range(n):
-            q[i] -= ak * Yj[i]
-    j = slots[m - 1]
-    Yj = Y[j]
-    yDy = 0.0
-    for i in range(n):
-        yDy += Yj[i] * D[i] * Yj[i]
-    gamma = (1.0 / rho[j]) / yDy
-    r = np.empty(n)
-    for i in range(n):
-        r[i] = gamma * D[i] * q[i]
-    for k in range(m):
-        j = slots[k]
-        b = rho[j] * _dot(Y[j], r)
-        c = a[k] - b
-        Sj = S[j]
-        for i in range(n):
-            r[i] += c * Sj[i]
-    for i in range(n):
-        r[i] = -r[i]
-    return r
-
-
-@jit
 def two_loop_first(S, Y, rho, slots, g):
     """The first loop of :func:`two_loop` for a general ``H0``: returns ``(q, a)``.
 
@@ -86,3 +47,24 @@ def two_loop_second(S, Y, rho, slots, r, a):
     for i in range(n):
         r[i] = -r[i]
     return r
+
+
+@jit
+def two_loop(S, Y, rho, slots, g, D):
+    """``-H g`` with ``H0 = γ D``, ``γ = sᵀy/(yᵀDy)`` of the latest pair.
+
+    ``S, Y`` (m, n) hold pairs in the circular ``slots`` order (oldest first).
+    Operation order matches the textbook recursion: :func:`two_loop_first`, the diagonal
+    ``H0``, :func:`two_loop_second`.
+    """
+    n = g.shape[0]
+    q, a = two_loop_first(S, Y, rho, slots, g)
+    j = slots[slots.shape[0] - 1]
+    Yj = Y[j]
+    yDy = 0.0
+    for i in range(n):
+        yDy += Yj[i] * D[i] * Yj[i]
+    gamma = (1.0 / rho[j]) / yDy
+    for i in range(n):
+        q[i] = gamma * D[i] * q[i]
+    return two_loop_second(S, Y, rho, slots, q, a)
