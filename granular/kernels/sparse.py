@@ -1,11 +1,11 @@
-"""Sparse triangular solves with several right-hand sides (numba), for a factorized preconditioner.
+"""Sparse triangular solves with three right-hand sides (numba), for a factorized preconditioner.
 
 SuperLU's own ``solve`` costs several times the flops of its factors at the sizes of a
 packing's contact network (its supernodal dense kernels do not pay for a graph Laplacian's
 thin supernodes), so :class:`~granular.optimizers.precon.ContactPreconditioner` keeps the
-factors ``L``, ``U`` (CSC) and solves with these loops: column-oriented, one pass over
-each factor for all right-hand sides, the order of operations fixed (serial, bit-identical
-for any thread count).
+factors ``L``, ``U`` (CSC, strict parts and diagonals apart, :func:`strict_part`) and solves
+with :func:`lu_solve3`: column-oriented, one pass over each factor for the three lattice
+components, the order of operations fixed (serial, bit-identical for any thread count).
 """
 from __future__ import annotations
 
@@ -15,42 +15,90 @@ from .._numba import jit
 
 
 @jit
-def lu_solve(l_ptr, l_idx, l_val, l_diag, u_ptr, u_idx, u_val, u_diag, perm_r, perm_c, b):
-    """``x = A⁻¹ b`` for ``Pr A Pc = L U`` (SuperLU's convention), ``b`` (n, k).
+def strict_part(ptr, idx, val, lower):
+    """The strictly lower (``lower``) or upper part of a CSC triangle and its diagonal.
 
-    ``*_ptr, *_idx, *_val`` are the CSC arrays of ``L`` (lower) and ``U`` (upper);
-    ``*_diag`` the position of each column's diagonal entry in ``*_val``;
-    ``(Pr b)[perm_r[i]] = b[i]`` and ``x[i] = (Pc⁻¹ x)[perm_c[i]]``.
+    Returns ``(ptr, idx, val, diagonal)``: the CSC arrays of the strict part, entries in
+    their stored order, and the diagonal values; ``diagonal[j]`` is NaN where column ``j``
+    stores no diagonal entry (the caller refuses such a factor).
     """
-    n, k = b.shape
-    z = np.empty((n, k))
+    n = ptr.shape[0] - 1
+    count = 0
+    for j in range(n):
+        for p in range(ptr[j], ptr[j + 1]):
+            i = idx[p]
+            if (lower and i > j) or (not lower and i < j):
+                count += 1
+    sptr = np.empty(n + 1, np.int64)
+    sidx = np.empty(count, np.int64)
+    sval = np.empty(count)
+    diag = np.full(n, np.nan)
+    q = 0
+    for j in range(n):
+        sptr[j] = q
+        for p in range(ptr[j], ptr[j + 1]):
+            i = idx[p]
+            if i == j:
+                diag[j] = val[p]
+            elif (lower and i > j) or (not lower and i < j):
+                sidx[q] = i
+                sval[q] = val[p]
+                q += 1
+    sptr[n] = q
+    return sptr, sidx, sval, diag
+
+
+@jit
+def lu_solve3(l_ptr, l_idx, l_val, l_diag, u_ptr, u_idx, u_val, u_diag, perm_r, perm_c, b):
+    """``x = A⁻¹ b`` for ``Pr A Pc = L U`` (SuperLU's convention), ``b`` (n, 3).
+
+    ``*_ptr, *_idx, *_val`` are the CSC arrays of the strict parts of ``L`` (lower) and
+    ``U`` (upper) (:func:`strict_part`), ``*_diag`` their diagonals;
+    ``(Pr b)[perm_r[i]] = b[i]`` and ``x[i] = (Pc⁻¹ x)[perm_c[i]]``.  Each column's
+    operations (``z_j /= d_j``, then ``z_i -= v z_j`` over the column's entries in order)
+    are those of the textbook column-oriented substitution, for each right-hand side.
+    """
+    n = b.shape[0]
+    z = np.empty((n, 3))
     for i in range(n):
-        for c in range(k):
-            z[perm_r[i], c] = b[i, c]
+        r = perm_r[i]
+        z[r, 0] = b[i, 0]
+        z[r, 1] = b[i, 1]
+        z[r, 2] = b[i, 2]
     # L z' = z, column by column
     for j in range(n):
-        d = l_val[l_diag[j]]
-        for c in range(k):
-            z[j, c] /= d
+        d = l_diag[j]
+        z0 = z[j, 0] / d
+        z1 = z[j, 1] / d
+        z2 = z[j, 2] / d
+        z[j, 0] = z0
+        z[j, 1] = z1
+        z[j, 2] = z2
         for p in range(l_ptr[j], l_ptr[j + 1]):
             i = l_idx[p]
-            if i > j:
-                v = l_val[p]
-                for c in range(k):
-                    z[i, c] -= v * z[j, c]
+            v = l_val[p]
+            z[i, 0] -= v * z0
+            z[i, 1] -= v * z1
+            z[i, 2] -= v * z2
     # U y = z', columns from the last
     for j in range(n - 1, -1, -1):
-        d = u_val[u_diag[j]]
-        for c in range(k):
-            z[j, c] /= d
+        d = u_diag[j]
+        z0 = z[j, 0] / d
+        z1 = z[j, 1] / d
+        z2 = z[j, 2] / d
+        z[j, 0] = z0
+        z[j, 1] = z1
+        z[j, 2] = z2
         for p in range(u_ptr[j], u_ptr[j + 1]):
             i = u_idx[p]
-            if i < j:
-                v = u_val[p]
-                for c in range(k):
-                    z[i, c] -= v * z[j, c]
-    x = np.empty((n, k))
+            v = u_val[p]
+            z[i, 0] -= v * z0
+            z[i, 1] -= v * z1
+            z[i, 2] -= v * z2
+    x = np.empty((n, 3))
     for i in range(n):
-        for c in range(k):
-            x[i, c] = z[perm_c[i], c]
+        r = perm_c[i]
+        x[i, 0] = z[r, 0]
+        x[i, 1] = z[r, 1]
+        x[i, 2] = z[r, 2]
     return x

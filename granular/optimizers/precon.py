@@ -40,25 +40,24 @@ __all__ = ["ContactPreconditioner"]
 
 
 def _lu_solve(*args):
-    from ..kernels.sparse import lu_solve
+    from ..kernels.sparse import lu_solve3
 
-    return lu_solve(*args)
+    return lu_solve3(*args)
 
 
 def _factor_arrays(lu) -> tuple:
-    """CSC arrays, diagonal positions and permutations of SuperLU's factors, for
-    :func:`granular.kernels.sparse.lu_solve`."""
+    """Strict parts, diagonals and permutations of SuperLU's factors, for
+    :func:`granular.kernels.sparse.lu_solve3`."""
+    from ..kernels.sparse import strict_part
+
     out = []
-    for F in (lu.L.tocsc(), lu.U.tocsc()):
+    for F, lower in ((lu.L.tocsc(), True), (lu.U.tocsc(), False)):
         F.sort_indices()
-        ptr, idx = F.indptr.astype(np.int64), F.indices.astype(np.int64)
-        col = np.repeat(np.arange(F.shape[1]), np.diff(ptr))
-        diag = np.full(F.shape[1], -1, dtype=np.int64)
-        on = np.flatnonzero(idx == col)
-        diag[col[on]] = on
-        if np.any(diag < 0):
+        part = strict_part(F.indptr.astype(np.int64), F.indices.astype(np.int64),
+                           np.ascontiguousarray(F.data, dtype=np.float64), lower)
+        if not np.all(np.isfinite(part[3])):
             raise FloatingPointError("a triangular factor lacks a diagonal entry")
-        out += [ptr, idx, np.ascontiguousarray(F.data, dtype=np.float64), diag]
+        out += list(part)
     return (*out, lu.perm_r.astype(np.int64), lu.perm_c.astype(np.int64))
 
 
