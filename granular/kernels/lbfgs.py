@@ -68,3 +68,49 @@ def two_loop(S, Y, rho, slots, g, D):
     for i in range(n):
         q[i] = gamma * D[i] * q[i]
     return two_loop_second(S, Y, rho, slots, q, a)
+
+
+@jit
+def memory_slots(head, count, m):
+    """The circular store's slots, oldest first: ``(head - count + k) mod m``, k < count."""
+    slots = np.empty(count, np.int64)
+    for k in range(count):
+        slots[k] = (head - count + k) % m
+    return slots
+
+
+@jit
+def direction(S, Y, rho, head, count, g, D):
+    """``(d, gᵀd)``: the direction ``d = -H g`` of :func:`two_loop` over the ``count``
+    pairs stored before slot ``head``, and its slope (``np.dot``, as ``g @ d``)."""
+    d = two_loop(S, Y, rho, memory_slots(head, count, S.shape[0]), g, D)
+    return d, _dot(g, d)
+
+
+@jit
+def update(x, xn, g, gn, D, S, Y, rho, head, curvature_eps):
+    """Store the pair ``s = xn - x``, ``y = gn - g`` in slot ``head`` if it passes the
+    curvature test ``sᵀy > curvature_eps·|s|·|y|``.
+
+    Returns ``(stored, γ)``, ``γ = sᵀy / (yᵀ D y)`` when stored.  The operations are
+    the NumPy expressions ``s @ y``, ``np.linalg.norm`` (``sqrt(x @ x)``) and
+    ``y @ (D * y)``, with the same dot products.
+    """
+    n = x.shape[0]
+    s = np.empty(n)
+    y = np.empty(n)
+    for i in range(n):
+        s[i] = xn[i] - x[i]
+        y[i] = gn[i] - g[i]
+    sy = _dot(s, y)
+    if not sy > curvature_eps * np.sqrt(_dot(s, s)) * np.sqrt(_dot(y, y)):
+        return False, 0.0
+    Sh = S[head]
+    Yh = Y[head]
+    t = np.empty(n)
+    for i in range(n):
+        Sh[i] = s[i]
+        Yh[i] = y[i]
+        t[i] = D[i] * y[i]
+    rho[head] = 1.0 / sy
+    return True, sy / _dot(y, t)

@@ -94,8 +94,16 @@ class LBFGSParams(OptimizerParams):
         return self
 
 
-_two_loop = None  # numba kernel, imported on first use
-_trial = None     # granular.kernels.vector.trial_point, imported on first use
+_lbfgs_kernels = None  # granular.kernels.lbfgs, imported on first use (validation stays light)
+_trial = None          # granular.kernels.vector.trial_point, imported on first use
+
+
+def _kernels():
+    global _lbfgs_kernels
+    if _lbfgs_kernels is None:
+        from ..kernels import lbfgs
+        _lbfgs_kernels = lbfgs
+    return _lbfgs_kernels
 
 
 def _trial_point(x, d, alpha, ref):
@@ -125,6 +133,10 @@ class _Memory:
         self.S[self.head] = s
         self.Y[self.head] = y
         self.rho[self.head] = 1.0 / sy
+        self.advance()
+
+    def advance(self) -> None:
+        """Count the pair just written into slot ``head``."""
         self.head = (self.head + 1) % self.m
         self.count = min(self.count + 1, self.m)
 
@@ -137,12 +149,23 @@ class _Memory:
 
     def direction(self, g: np.ndarray, D: np.ndarray) -> np.ndarray:
         """``-H·g`` by the two-loop recursion with ``H0 = γ·D``."""
-        global _two_loop
-        if _two_loop is None:
-            from ..kernels.lbfgs import two_loop as _t
-            _two_loop = _t
-        slots = np.array(self.order(), dtype=np.int64)
-        return _two_loop(self.S, self.Y, self.rho, slots, g, D)
+        return self.direction_and_slope(g, D)[0]
+
+    def direction_and_slope(self, g: np.ndarray, D: np.ndarray) -> tuple[np.ndarray, float]:
+        """``(d, gᵀd)``, ``d = -H·g`` by the two-loop recursion with ``H0 = γ·D`` (one
+        compiled call)."""
+        d, slope = _kernels().direction(self.S, self.Y, self.rho, self.head, self.count, g, D)
+        return d, float(slope)
+
+    def update(self, x, xn, g, gn, D, curvature_eps: float) -> float | None:
+        """Store ``s = xn - x``, ``y = gn - g`` if ``sᵀy > curvature_eps·|s|·|y|``;
+        returns ``γ = sᵀy / (yᵀDy)`` when stored, else ``None`` (one compiled call)."""
+        stored, gamma = _kernels().update(x, xn, g, gn, D, self.S, self.Y, self.rho, self.head,
+                                          float(curvature_eps))
+        if not stored:
+            return None
+        self.advance()
+        return float(gamma)
 
     def direction_with(self, g: np.ndarray, H0) -> np.ndarray:
         """``-H·g`` by the two-loop recursion with ``H0`` a callable (``H0(q)`` = ``H0·q``)."""
@@ -271,12 +294,13 @@ class LBFGS(Optimizer):
         steepest = mem.count == 0
         if steepest:
             d = -st.gamma * h0(g)
+            dphi0 = float(g @ d)
         elif P is None:
-            d = mem.direction(g, D)
+            d, dphi0 = mem.direction_and_slope(g, D)
         else:
             gamma = st.gamma
             d = mem.direction_with(g, lambda q: gamma * h0(q))
-        dphi0 = float(g @ d)
+            dphi0 = float(g @ d)
         if not (np.isfinite(dphi0) and dphi0 < 0.0):
             mem.reset()
             steepest = True
@@ -311,12 +335,17 @@ class LBFGS(Optimizer):
             # the problem's check expects the latest evaluation at the accepted point
             fn, gn, _ = point.evaluate(problem, xn)
             acc = _Trial(acc.alpha, xn, fn, gn, float(gn @ d), True)
-        s = xn - x
-        y = acc.g - g
-        sy = float(s @ y)
-        if sy > p.curvature_eps * np.linalg.norm(s) * np.linalg.norm(y):
-            mem.push(s, y, sy)
-            st.gamma = sy / float(y @ h0(y))
+        if P is None:
+            gamma = mem.update(x, xn, g, acc.g, D, p.curvature_eps)
+            if gamma is not None:
+                st.gamma = gamma
+        else:
+            s = xn - x
+            y = acc.g - g
+            sy = float(s @ y)
+            if sy > p.curvature_eps * np.linalg.norm(s) * np.linalg.norm(y):
+                mem.push(s, y, sy)
+                st.gamma = sy / float(y @ h0(y))
         st.since_D += 1
         if st.since_P >= 0:
             st.since_P += 1
