@@ -618,8 +618,11 @@ def _read_only(*cmd, timeout=600):
               f"mount --bind {home} {home} && mount -o remount,bind,ro {home} || exit 99; "
               f'cd {home} && HOME={home} XDG_CACHE_HOME={home}/.cache exec "$@"')
     env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"}
-    proc = subprocess.run(["unshare", "-m", "--propagation", "private", "sh", "-c", script, "sh", *cmd],
-                          capture_output=True, text=True, timeout=timeout, env=env)
+    try:
+        proc = subprocess.run(["unshare", "-m", "--propagation", "private", "sh", "-c", script, "sh",
+                               *cmd], capture_output=True, text=True, timeout=timeout, env=env)
+    finally:
+        shutil.rmtree(home, ignore_errors=True)
     if proc.returncode == 99 or "unshare failed" in proc.stderr or "Operation not permitted" in proc.stderr:
         pytest.skip(f"no read-only bind mount here: {proc.stderr.strip()[:200]}")
     return proc

@@ -452,6 +452,18 @@ def test_mesh_example_params_cube():
     assert np.allclose(m.inertia, np.eye(3) / 6, atol=1e-12)
 
 
+def test_mesh_example_params_write_nothing():
+    # the example is the package's own file: no temporary folder that a killed worker leaves behind
+    import tempfile
+    from pathlib import Path
+
+    import granular
+
+    path = Path(MeshPolyhedron.example_params()["path"])
+    assert path.is_file() and Path(granular.__file__).resolve().parent in path.resolve().parents
+    assert not str(path.resolve()).startswith(str(Path(tempfile.gettempdir()).resolve()))
+
+
 def test_mesh_errors(tmp_path):
     trimesh = require("trimesh")
     with pytest.raises(ValueError, match="missing.stl.*does not exist"):

@@ -5,7 +5,7 @@ trimesh is imported only when a mesh shape is built, never at import time.
 from __future__ import annotations
 
 import os
-import tempfile
+from pathlib import Path
 from typing import ClassVar
 
 import numpy as np
@@ -133,18 +133,10 @@ class MeshPolyhedron(ConvexPolyhedron):
 
     @classmethod
     def example_params(cls) -> dict:
-        """A unit cube written as STL into this process's temporary folder (made on the first
-        call, removed when the interpreter exits)."""
-        import trimesh
-
-        global _EXAMPLE_DIR
-        if _EXAMPLE_DIR is None:
-            _EXAMPLE_DIR = tempfile.TemporaryDirectory(prefix="granular-mesh-")
-        path = os.path.join(_EXAMPLE_DIR.name, "cube.stl")
-        if not os.path.exists(path):
-            trimesh.creation.box(extents=(1.0, 1.0, 1.0)).export(path)
-        return {"path": path}
+        """A unit cube, the STL file shipped with the package (``granular/shapes/data/cube.stl``;
+        nothing is written)."""
+        return {"path": str(EXAMPLE_MESH)}
 
 
-#: The folder of :meth:`MeshPolyhedron.example_params` (one per process, removed at exit).
-_EXAMPLE_DIR = None
+#: The unit-cube STL of :meth:`MeshPolyhedron.example_params` (package data).
+EXAMPLE_MESH = Path(__file__).resolve().parent / "data" / "cube.stl"
