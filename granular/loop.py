@@ -196,9 +196,11 @@ class Checkpoints(Observer):
             return None
         rec = event.record
         rec.totals.wall = now - self.run.t_start
+        rec.totals.cpu = time.process_time() - self.run.c_start
         ck = {"stage": event.stage, "x": np.asarray(event.info.x), "problem": event.problem.snapshot(),
               "iterations": rec.totals.iterations, "evaluations": rec.totals.evaluations,
-              "wall_time_s": rec.totals.wall, "stage_base_iterations": self.run.base_iterations,
+              "wall_time_s": rec.totals.wall, "cpu_time_s": rec.totals.cpu,
+              "stage_base_iterations": self.run.base_iterations,
               "stage_base_evaluations": self.run.base_evaluations}
         snap = getattr(event.info, "snapshot", None)
         if snap is not None:
@@ -330,12 +332,14 @@ class Run:
             rec = self.record = read_record(data, source=str(self.out),
                                             measures=type(sim.protocol).Measures)
             start_stage = int(ck["stage"])
-            rec.totals = Totals(int(ck["iterations"]), int(ck["evaluations"]), float(ck["wall_time_s"]))
+            rec.totals = Totals(int(ck["iterations"]), int(ck["evaluations"]), float(ck["wall_time_s"]),
+                                float(ck.get("cpu_time_s", float("nan"))))
             state = hdf5.read_state(self.out, shapes=sim.shapes)
             checkpoint = ck
         else:
             state = None  # the first stage's start (a protocol's seeded start, or the spec's)
         self.t_start = time.perf_counter() - rec.totals.wall
+        self.c_start = time.process_time() - rec.totals.cpu
         stopped = None
         try:
             for k in range(start_stage, len(self.stages)):
@@ -369,7 +373,8 @@ class Run:
                     self.file.save(rec, state, self.partial_summary(), complete=False,
                                    checkpoint={"stage": k + 1, "iterations": rec.totals.iterations,
                                                "evaluations": rec.totals.evaluations,
-                                               "wall_time_s": rec.totals.wall})
+                                               "wall_time_s": rec.totals.wall,
+                                               "cpu_time_s": rec.totals.cpu})
         finally:
             for obs in self.observers:
                 obs.close()
@@ -493,13 +498,15 @@ class Run:
                                    deviatoric_ext=stage.deviatoric, measures=measures,
                                    analysis=scalars, message=message), state)
         rec.totals.wall = time.perf_counter() - self.t_start
+        rec.totals.cpu = time.process_time() - self.c_start
         return state
 
     def partial_summary(self):
         """The summary of the stages so far (what a checkpoint stores)."""
         return run_summary(len(self.sim.species), self.spec, self.record.stages, self.record.totals,
                            time.perf_counter() - self.t_start,
-                           warn_thin_cell=not self.sim.protocol.self_images)
+                           warn_thin_cell=not self.sim.protocol.self_images,
+                           cpu=time.process_time() - self.c_start)
 
     def _finish_run(self, state, stopped) -> RunResult:
         """The run's result.  The minimized state and the summary are stored first (a
@@ -520,7 +527,8 @@ class Run:
         summary = run_summary(len(sim.species), self.spec, done, rec.totals,
                               time.perf_counter() - self.t_start, protocol=sim.protocol.summarize(done),
                               outcome=outcome, stopped=bool(stopped), final=k_final,
-                              warn_thin_cell=not sim.protocol.self_images)
+                              warn_thin_cell=not sim.protocol.self_images,
+                              cpu=time.process_time() - self.c_start)
         if self.file is not None:
             self.file.save(rec, state, summary, complete=True)
         # the analyses see the stress of the stage that produced the final state

@@ -95,6 +95,9 @@ class Totals:
     iterations: int = 0
     evaluations: int = 0
     wall: float = 0.0
+    #: CPU seconds of the process (every thread); NaN after resuming a checkpoint written
+    #: before CPU time was recorded
+    cpu: float = 0.0
 
 
 #: The run summary's figures that are the last stage's own (the counts are the run's totals).
@@ -105,9 +108,10 @@ _FROM_LAST_STAGE = tuple(k for k in RunSummary.model_fields if k in StageResult.
 def run_summary(n_grains: int, spec, done: list[StageResult], totals: Totals, elapsed: float,
                 protocol: ProtocolSummary | None = None, outcome: str | None = None,
                 stopped: bool = False, final: int | None = None,
-                warn_thin_cell: bool = True) -> RunSummary:
+                warn_thin_cell: bool = True, cpu: float | None = None) -> RunSummary:
     """The :class:`RunSummary` of the stages ``done`` (the figures of the stage ``final``,
-    by default the last, the totals, the protocol's figures and the outcome; a cell thinner
+    by default the last, the totals (``cpu``: the CPU seconds so far, default ``totals.cpu``),
+    the protocol's figures and the outcome; a cell thinner
     than a grain's interaction diameter is warned about unless ``warn_thin_cell`` is False)."""
     last = (done[-1] if final is None else done[final]) if done else None
     if last is not None:
@@ -117,6 +121,7 @@ def run_summary(n_grains: int, spec, done: list[StageResult], totals: Totals, el
         s = dict(density=nan, pressure_ext=spec.stress.pressure, pressure_ratio=nan, max_shear_ratio=nan)
     s.update(n_grains=int(n_grains), iterations=int(totals.iterations),
              evaluations=int(totals.evaluations), wall_time_s=float(elapsed),
+             cpu_time_s=float(totals.cpu if cpu is None else cpu),
              converged=bool(done) and all(d.converged for d in done) and not stopped,
              stages=len(done), outcome=outcome)
     if warn_thin_cell and last is not None and last.cell_width_ratio < 1.0:

@@ -211,6 +211,10 @@ class RunSummary(_Record):
     iterations: int = Field(description="Optimizer iterations over all stages.")
     evaluations: int = Field(description="Enthalpy evaluations over all stages.")
     wall_time_s: float
+    cpu_time_s: float | None = Field(
+        None, description="CPU seconds of the process over all stages (every thread; NaN for a "
+                          "run resumed from a file written before CPU time was recorded, absent "
+                          "in such files).")
     converged: bool = Field(description="Every stage converged and the schedule was not stopped.")
     outcome: str | None = Field(None, description="'completed', 'not converged', or why the "
                                 "schedule stopped early; unset in a checkpoint.")

@@ -90,6 +90,8 @@ def _kill_and_resume(tmp_path, spec_data, n_checkpoints=2):
     leftovers = [p.name for p in killed.parent.iterdir() if p.name != "r.h5"]
     # a killed writer may leave its temporary and its (released) lock file, nothing else
     assert all(name.startswith(".r.h5.tmp-") or name == ".r.h5.lock" for name in leftovers), leftovers
+    cpu_at_checkpoint = float(data["checkpoint"]["cpu_time_s"])
+    assert 0.0 < cpu_at_checkpoint < float("inf")
     resumed = run_cli("run", "--resume", killed, "--json", "--quiet", timeout=900)
     assert resumed.returncode == 0, resumed.stderr
     assert resumed.stderr == ""
@@ -103,6 +105,27 @@ def _kill_and_resume(tmp_path, spec_data, n_checkpoints=2):
     assert s_res["iterations"] == s_ref["iterations"]
     assert s_res["density"] == s_ref["density"] and s_res["pressure_ratio"] == s_ref["pressure_ratio"]
     assert "checkpoint" not in read_run(killed)
+    # CPU time is counted over the sittings, like the wall time
+    assert 0.0 < s_ref["cpu_time_s"] < float("inf")
+    assert cpu_at_checkpoint < s_res["cpu_time_s"] < float("inf")
+
+
+def test_resume_of_a_checkpoint_without_cpu_time(tmp_path):
+    """A file written before CPU time was recorded resumes, and says its CPU time is unknown."""
+    import h5py
+
+    spec = write_json(tmp_path / "spec.json", sphere_spec(32, 32, seed=7, pressure=1e-3,
+                                                          output={"checkpoint_interval_s": 0.2}))
+    killed = tmp_path / "r.h5"
+    _kill_mid_run(spec, killed, 1)
+    with h5py.File(killed, "r+") as f:
+        del f["checkpoint"].attrs["cpu_time_s"]
+    resumed = run_cli("run", "--resume", killed, "--json", "--quiet", timeout=900)
+    assert resumed.returncode == 0, resumed.stderr
+    s = last_json_line(resumed.stdout)
+    assert s["converged"]
+    cpu = s["cpu_time_s"]
+    assert cpu is None or cpu != cpu, cpu  # unknown: null (or NaN), not a part counted as the whole
 
 
 def test_kill_and_resume_small(tmp_path):
