@@ -196,6 +196,7 @@ class _State:
     since_D: int = 0
     P: object | None = None   # ContactPreconditioner, or None (no contacts yet)
     since_P: int = -1         # iterations since P was built; -1: build at the next step
+    fused: object | None = None  # the compiled step where it applies (granular.optimizers.fused)
 
 
 class LBFGS(Optimizer):
@@ -234,7 +235,10 @@ class LBFGS(Optimizer):
                 getattr(problem, "contact_preconditioner", None)):
             raise ValueError("precondition='contacts' needs a problem with a contact network "
                              f"(contact_preconditioner); {type(problem).__name__} has none")
-        return _State(_Memory(self.params.memory, point.x.size))
+        from .fused import SphereStep
+
+        return _State(_Memory(self.params.memory, point.x.size),
+                      fused=SphereStep.build(problem, self.params))
 
     def restore(self, problem: Problem, point: Point, snapshot: dict) -> _State:
         p = self.params
@@ -278,6 +282,11 @@ class LBFGS(Optimizer):
         st.D = None
 
     def step(self, problem: Problem, point: Point, st: _State) -> StepOutcome:
+        if st.fused is not None:
+            # the same iteration as one compiled call (harmonic spheres, variable cell), or None
+            outcome = st.fused.step(point, st)
+            if outcome is not None:
+                return outcome
         p = self.params
         mem = st.mem
         x, f, g = point.x, point.value, point.gradient

@@ -1,0 +1,111 @@
+"""A compiled L-BFGS iteration for the commonest problem: harmonic spheres in a variable cell.
+
+:class:`SphereStep` runs :meth:`LBFGS.step <granular.optimizers.lbfgs.LBFGS.step>` as one numba
+call (:func:`granular.kernels.fused.sphere_lbfgs_step`) where the problem is an
+:class:`~granular.enthalpy.EnthalpyProblem` of harmonic spheres (no orientations, at least two
+grains) in a variable cell without deviatoric stress, the optimizer uses the diagonal
+preconditioner refreshed every iteration, and the pair loop runs serially.  The compiled step
+computes the same numbers as the Python one (the same kernels, the glue as the same IEEE
+operations), so the run is the same bit for bit; it only removes the Python between the
+kernels (~75 µs per iteration at 400 spheres, docs/performance.md).  Anything it does not
+cover (a Verlet rebuild, a degenerate cell, a line search that does not end on its first
+trials' usual terms, an empty memory) it hands back untouched, and the Python step runs.
+
+Set ``GRANULAR_FUSED=0`` in the environment to turn it off (for comparisons).
+"""
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+from .base import Point, StepOutcome
+
+_kernels = None
+
+
+def _k():
+    global _kernels
+    if _kernels is None:
+        from ..kernels import fused
+        _kernels = fused
+    return _kernels
+
+
+class SphereStep:
+    """The compiled step for one problem, or use :meth:`build` to learn that there is none."""
+
+    def __init__(self, problem, params) -> None:
+        self.problem = problem
+        self.params = params
+        p = problem
+        self.diameters = np.ascontiguousarray(p.potential.diameters, dtype=np.float64)
+        self.epsilon = float(p.potential.potential.params.epsilon)
+        self.k0 = float(p._stiffness)
+        # EnthalpyProblem.preconditioner: static = n k0 (2 r̄)² / 5 and the displacement cap's
+        # numerator (limits.displacement · r_min), the same Python floats
+        self.static = p.n * p._stiffness * (2.0 * p._mean_radius) ** 2 / 5.0
+        self.disp_num = p.limits.displacement * p._min_radius
+        self.strain_limit = float(p.limits.strain)
+
+    @classmethod
+    def build(cls, problem, params) -> "SphereStep | None":
+        """The compiled step where it applies to ``problem`` and these L-BFGS ``params``, else ``None``."""
+        if os.environ.get("GRANULAR_FUSED", "1") == "0":
+            return None
+        from ..cells.metric import VariableCell
+        from ..enthalpy import EnthalpyProblem
+        from ..kernels import pairs
+        from ..potentials.harmonic import BoundHarmonicSpheres
+
+        if not (type(problem) is EnthalpyProblem and type(problem.potential) is BoundHarmonicSpheres
+                and type(problem.cell) is VariableCell and problem.n >= 2 and problem.n_rot == 0
+                and not problem._deviatoric_load):
+            return None
+        if not (params.precondition == "diagonal" and params.precondition_every == 1):
+            return None
+        if pairs.PARALLEL_MIN_PAIRS is not None:
+            return None
+        return cls(problem, params)
+
+    def step(self, point: Point, st) -> StepOutcome | None:
+        """One iteration from ``point``, or ``None`` (nothing changed: run the Python step)."""
+        from ..kernels import pairs
+
+        p, prm, mem = self.problem, self.params, st.mem
+        if pairs.PARALLEL_MIN_PAIRS is not None:
+            return None
+        last = p._last
+        verlet = p.verlet
+        if (mem.count == 0 or last is None or last["xref"] is not point.x or verlet.pairs is None
+                or verlet._s0 is None or verlet._s0.shape[0] != p.n):
+            return None
+        ev = last["ev"]
+        pl = verlet.pairs
+        out = _k().sphere_lbfgs_step(
+            point.x, point.value, point.gradient, p.n, p.cell._hr, self.diameters, self.epsilon,
+            pl.i, pl.j, pl.shift, verlet._s0, verlet._h0inv, verlet.reach, verlet.margin, p.pressure,
+            p.T, ev.grain_stiffness, ev.n_contacts, float(ev.bulk_stiffness or 0.0), last["g"],
+            last["ginv"], last["h"], last["hinv"], self.k0, self.static, self.disp_num,
+            self.strain_limit, mem.S, mem.Y, mem.rho, mem.head, mem.count, st.alpha_scale, prm.c1,
+            prm.c2, prm.value_noise_ulps, prm.max_linesearch, prm.expand, prm.curvature_eps)
+        status, nev, D, xn, stored, gamma, e = out
+        if status != 0:
+            return None
+        (_, H, grad, energy, nc, fsum, bulk, forces, virial, stiffness, Dm, g, h, hinv, ginv, V) = e
+        from ..potentials.base import Evaluation
+
+        p.evaluations += nev
+        p._last = dict(x=xn.copy(), xref=xn, value=float(H), gradient=grad,
+                       ev=Evaluation(float(energy), forces, None, virial, int(nc), float(fsum), stiffness,
+                                     float(bulk)),
+                       D=Dm, g=g, h=h, hinv=hinv, ginv=ginv, V=float(V))
+        point.evaluations += nev
+        st.D = D
+        st.since_D = 1
+        st.failures = 0
+        st.alpha_scale = 1.0
+        if stored:
+            mem.advance()
+            st.gamma = float(gamma)
+        return StepOutcome.moved(xn, float(H), grad.copy())
