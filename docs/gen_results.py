@@ -474,7 +474,7 @@ def comparison(data: dict) -> list[str]:
 NOTES = """## Notes
 
 * **What ran, and what did not.**  Tetrahedra at N = 100, 400 and 1600 (4 seeds each, the
-  paper's sizes and seed count), cubes at 100, 400 and 1600 (4 seeds; the paper has 8 at 1600),
+  paper's sizes and seed count), cubes at 100, 400 and 1600 (4 seeds at 100 and 400; 8 at 1600, the paper's count),
   the octahedral family at N = 100 and 400 (the paper: 1600, 8 seeds), jamming thresholds by
   pressure ladders at N = 100 and 400 (tetrahedra) and 200 (family), the shear paths at 100
   (tetrahedra, as in the paper's Fig. 4) and 100, 400 and 1600 cubes (the paper: 1600).  All on
@@ -524,16 +524,19 @@ NOTES = """## Notes
   N = 400 against 1.23 ± 0.02 in the variable cell, and carry a residual shear stress
   τ_max/p = 0.022 (0.058 at N = 100): the fixed cell's shear stress falls with N and ⟨Z_ff⟩ is
   insensitive to the cell shape for N ≳ 400, as the paper finds.
-* **Cubes: more nematic order than the paper's.** At N = 1600, S2 = 0.26–0.44 (4 seeds) against
-  the paper's ≈ 0.2, and random orientations give 0.12 at this N (the sorting bias; the nematic
-  analysis reports it as `S2_isotropic`), so granular's cubes are somewhat more ordered.  S2
+* **Cubes: more nematic order than the paper's.** At N = 1600, 8 seeds (the paper's count; none
+  crystallized by the fixed rule): S2 = 0.297 ± 0.023 (standard error; seed s.d. 0.066, range
+  0.21–0.44) against the paper's ≈ 0.2, 4.2 standard errors above it.  Random orientations give
+  0.12 at this N (the estimator's finite-N floor, the same at the paper's N; the nematic analysis
+  reports it as `S2_isotropic`), so granular's cubes are somewhat more ordered.  The systematic
+  error is the optimizer path (below: ±0.2 across step caps at N = 400, not measured at 1600).  S2
   depends on the path of the minimization, not only on the seed: three 400-cube seeds give
   S2 = 0.26, 0.39, 0.44 with the default step caps (`limits.strain`, `displacement`,
   `rotation`), 0.47, 0.30, 0.86 with the caps ×4 and 0.60, 0.69, 0.37 with the caps ×¼ — no
   trend, a path-to-path spread of ±0.2 at this N (`python benchmarks/cube_order_vs_step_caps.py`,
   ≈ 10 CPU-minutes).  So a different
   optimizer path (the paper does not describe step caps) can plausibly account for the paper's
-  lower S2; it is not resolved here.  ⟨Z_ff⟩ = 1.84 ± 0.10 at N = 1600 (paper ≈ 2).  At N = 100
+  lower S2; it is not resolved here.  ⟨Z_ff⟩ = 1.86 ± 0.03 at N = 1600 (standard error; s.d. 0.08; paper ≈ 2).  At N = 100
   two of three seeds crystallized (left out), as the paper found for small cube systems.
 * **Yield under shear: one criterion, fixed in advance.**  A step yields when its compliance
   −Δε/Δτ exceeds k/G, G the elastic modulus of the path so far (the median step modulus of the
