@@ -388,6 +388,9 @@ class EnthalpyProblem:
 
     def _core_residuals(self, e) -> dict:
         """The convergence residuals and the few figures a progress line shows (cheap)."""
+        core = e.get("core")
+        if core is not None:   # computed with the evaluation (granular.optimizers.fused)
+            return dict(core)
         ev, V = e["ev"], e["V"]
         fc = ev.contact_force_sum / ev.n_contacts if ev.n_contacts else 0.0
         fmax = float(max_row_norm(ev.forces))

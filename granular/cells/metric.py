@@ -38,6 +38,17 @@ def _kernels():
     return _cell3
 
 
+_vector_kernels = None
+
+
+def _vector():
+    global _vector_kernels
+    if _vector_kernels is None:
+        from ..kernels import vector
+        _vector_kernels = vector
+    return _vector_kernels
+
+
 def _entry_weight(a: int, b: int) -> float:
     return 1.0 if a == b else 2.0
 
@@ -178,7 +189,8 @@ class VariableCell(Cell):
         return _WEIGHTS * bulk_stiffness * d[_ROWS] * d[_COLS]
 
     def rebase(self, xc):
-        if np.max(np.abs(xc)) <= self.params.rebase_strain:
+        # np.max(np.abs(xc)) <= rebase_strain, as one compiled call
+        if _vector().max_abs(np.ascontiguousarray(xc, dtype=float)) <= self.params.rebase_strain:
             return None
         self.bind(self.metric(xc))
         return np.zeros(6)

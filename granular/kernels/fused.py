@@ -21,9 +21,9 @@ from __future__ import annotations
 import numpy as np
 
 from .._numba import jit
-from .cell3 import (floored_inverse_stiffness, geometry, max_displacement, metric_derivative, mm3,
-                    strain_radius, variable_direction, variable_gradient, variable_metric,
-                    verlet_still_valid)
+from .cell3 import (floored_inverse_stiffness, geometry, max_displacement, max_row_norm,
+                    metric_derivative, mm3, strain_radius, variable_direction, variable_gradient,
+                    variable_metric, variable_residuals, verlet_still_valid)
 from .lbfgs import _dot, memory_slots, two_loop, update
 from .spheres import harmonic_lattice
 from .vector import all_finite, all_positive_finite, trial_point
@@ -112,17 +112,19 @@ def sphere_lbfgs_step(x, f0, g0, n, hr, diameters, epsilon, pair_i, pair_j, pair
     """One L-BFGS iteration (see the module docstring); the pair update writes slot ``head``.
 
     Returns ``(status, evaluations, D, xn, stored, gamma, <the evaluation at xn as
-    sphere_evaluate returns it>)``.  ``status`` :data:`FALLBACK`: nothing was changed.
+    sphere_evaluate returns it>, fmax, stress)``, the last two the convergence check's
+    ``max_row_norm(forces)`` and ``max(variable_residuals(...))`` at ``xn``.  ``status``
+    :data:`FALLBACK`: nothing was changed.
     """
     n3 = 3 * n
     D = sphere_preconditioner(n, stiffness_x, n_contacts_x, bulk_x, g_x, ginv_x, hr, k0, static)
     ev = no_evaluation()
     if not all_positive_finite(D) or count == 0:
-        return FALLBACK, 0, D, x, False, 0.0, ev
+        return FALLBACK, 0, D, x, False, 0.0, ev, 0.0, 0.0
     d = two_loop(S, Y, rho, memory_slots(head, count, S.shape[0]), g0, D)
     dphi0 = _dot(g0, d)
     if not (np.isfinite(dphi0) and dphi0 < 0.0):
-        return FALLBACK, 0, D, x, False, 0.0, ev
+        return FALLBACK, 0, D, x, False, 0.0, ev, 0.0, 0.0
     # EnthalpyProblem.max_step: displacement and strain caps (no rotations)
     amax = np.inf
     if n:
@@ -138,7 +140,7 @@ def sphere_lbfgs_step(x, f0, g0, n, hr, diameters, epsilon, pair_i, pair_j, pair
         if v < amax:
             amax = v
     if not amax > 0.0:
-        return FALLBACK, 0, D, x, False, 0.0, ev
+        return FALLBACK, 0, D, x, False, 0.0, ev, 0.0, 0.0
     alpha = amax if amax < alpha_scale else alpha_scale
     # LBFGS._line_search: lo starts at (0, x, f0, dphi0); hi unset
     eps_f = value_noise_ulps * _EPS * abs(f0)
@@ -155,13 +157,13 @@ def sphere_lbfgs_step(x, f0, g0, n, hr, diameters, epsilon, pair_i, pair_j, pair
                              reach, margin, pressure, T)
         ok_eval, ft, gt = ev[0], ev[1], ev[2]
         if not ok_eval:
-            return FALLBACK, 0, D, x, False, 0.0, ev
+            return FALLBACK, 0, D, x, False, 0.0, ev, 0.0, 0.0
         nev += 1
         if not (np.isfinite(ft) and all_finite(gt)):
-            return FALLBACK, 0, D, x, False, 0.0, ev
+            return FALLBACK, 0, D, x, False, 0.0, ev, 0.0, 0.0
         dphi = _dot(gt, d)
         if not np.isfinite(dphi):
-            return FALLBACK, 0, D, x, False, 0.0, ev
+            return FALLBACK, 0, D, x, False, 0.0, ev, 0.0, 0.0
         armijo = ft <= f0 + c1 * alpha * dphi0
         accept = armijo and dphi >= c2 * dphi0
         value_ok = armijo or ft <= f0 + eps_f
@@ -177,7 +179,10 @@ def sphere_lbfgs_step(x, f0, g0, n, hr, diameters, epsilon, pair_i, pair_j, pair
                     accept = True   # at the cap, still descending
         if accept:
             stored, gamma = update(x, xt, g0, gt, D, S, Y, rho, head, curvature_eps)
-            return DONE, nev, D, xt, stored, gamma, ev
+            # EnthalpyProblem._core_residuals' two kernel calls, at xt
+            fmax = max_row_norm(ev[7])
+            cres = variable_residuals(hr, ev[10], ev[14], pressure, ev[15])
+            return DONE, nev, D, xt, stored, gamma, ev, fmax, cres.max()
         # next trial
         if not have_hi:
             v = expand * alpha
@@ -203,4 +208,4 @@ def sphere_lbfgs_step(x, f0, g0, n, hr, diameters, epsilon, pair_i, pair_j, pair
             a_new = upper
         alpha = a_new
         width_prev = width
-    return FALLBACK, 0, D, x, False, 0.0, ev
+    return FALLBACK, 0, D, x, False, 0.0, ev, 0.0, 0.0

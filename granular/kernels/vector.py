@@ -47,3 +47,16 @@ def trial_point(x, d, alpha, ref):
         if same and v != ref[k]:
             same = False
     return out, same
+
+
+@jit
+def max_abs(a):
+    """``np.max(np.abs(a))`` of a 1-d array (0.0 when empty; NaN when any entry is NaN)."""
+    m = 0.0
+    for k in range(a.shape[0]):
+        v = abs(a[k])
+        if v != v:
+            return v   # NaN propagates, as in np.max
+        if v > m:
+            m = v
+    return m

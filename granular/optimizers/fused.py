@@ -19,6 +19,7 @@ import os
 
 import numpy as np
 
+from ..potentials.base import Evaluation
 from .base import Point, StepOutcome
 
 _kernels = None
@@ -89,17 +90,26 @@ class SphereStep:
             last["ginv"], last["h"], last["hinv"], self.k0, self.static, self.disp_num,
             self.strain_limit, mem.S, mem.Y, mem.rho, mem.head, mem.count, st.alpha_scale, prm.c1,
             prm.c2, prm.value_noise_ulps, prm.max_linesearch, prm.expand, prm.curvature_eps)
-        status, nev, D, xn, stored, gamma, e = out
+        status, nev, D, xn, stored, gamma, e, fmax, stress = out
         if status != 0:
             return None
         (_, H, grad, energy, nc, fsum, bulk, forces, virial, stiffness, Dm, g, h, hinv, ginv, V) = e
-        from ..potentials.base import Evaluation
-
+        V = float(V)
+        nc = int(nc)
+        # EnthalpyProblem._core_residuals at xn (the same expressions; torques: none)
+        fc = fsum / nc if nc else 0.0
+        fmax = float(fmax)
+        force_res = fmax / fc if fc > 0 else (0.0 if fmax == 0 else np.inf)
+        if nc == 0:
+            force_res = np.inf
+        p_int = (virial[0, 0] + virial[1, 1] + virial[2, 2]) / (3.0 * V)
+        core = dict(force=float(force_res), torque=0.0, stress=float(stress),
+                    density=p._grain_volume / V, pressure_ratio=float(p_int / p.pressure), n_contacts=nc)
         p.evaluations += nev
         p._last = dict(x=xn.copy(), xref=xn, value=float(H), gradient=grad,
-                       ev=Evaluation(float(energy), forces, None, virial, int(nc), float(fsum), stiffness,
+                       ev=Evaluation(float(energy), forces, None, virial, nc, float(fsum), stiffness,
                                      float(bulk)),
-                       D=Dm, g=g, h=h, hinv=hinv, ginv=ginv, V=float(V))
+                       D=Dm, g=g, h=h, hinv=hinv, ginv=ginv, V=V, core=core)
         point.evaluations += nev
         st.D = D
         st.since_D = 1
