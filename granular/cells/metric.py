@@ -184,9 +184,10 @@ class VariableCell(Cell):
                                              float(V))
 
     def curvature(self, g, bulk_stiffness, ginv=None):
-        B = self._hr @ (np.linalg.inv(g) if ginv is None else ginv) @ self._hr  # (I + 2ε)⁻¹
-        d = np.diag(B)
-        return _WEIGHTS * bulk_stiffness * d[_ROWS] * d[_COLS]
+        # B = hr @ ginv @ hr  ((I + 2ε)⁻¹); d = np.diag(B); _WEIGHTS * bulk * d[_ROWS] * d[_COLS]
+        ginv = np.linalg.inv(g) if ginv is None else ginv
+        return _kernels().variable_curvature(self._hr, np.ascontiguousarray(ginv, dtype=float),
+                                             float(bulk_stiffness))
 
     def rebase(self, xc):
         # np.max(np.abs(xc)) <= rebase_strain, as one compiled call

@@ -215,3 +215,17 @@ def variable_residuals(hr, D, ginv, pressure, V):
 def strain_radius(hinv, dg):
     """Largest principal strain rate ``ρ(sym(½ h⁻¹ δg h⁻¹))`` of a metric direction ``δg``."""
     return spectral_radius_sym(mm3(mm3(0.5 * hinv, dg), hinv))
+
+
+@jit
+def variable_curvature(hr, ginv, bulk):
+    """``VariableCell.curvature``: ``w ∘ bulk ∘ B_aa B_bb`` at the six entries, ``B = h_r g⁻¹ h_r``
+    (``((w·bulk)·B_aa)·B_bb``, the order of ``_WEIGHTS * bulk * d[_ROWS] * d[_COLS]``)."""
+    B = mm3(mm3(hr, ginv), hr)
+    rows = (0, 1, 2, 1, 0, 0)
+    cols = (0, 1, 2, 2, 2, 1)
+    weights = (1.0, 1.0, 1.0, 2.0, 2.0, 2.0)
+    out = np.empty(6)
+    for k in range(6):
+        out[k] = weights[k] * bulk * B[rows[k], rows[k]] * B[cols[k], cols[k]]
+    return out

@@ -22,11 +22,11 @@ import numpy as np
 
 from .._numba import jit
 from .cell3 import (floored_inverse_stiffness, geometry, max_displacement, max_row_norm,
-                    metric_derivative, mm3, strain_radius, variable_direction, variable_gradient,
-                    variable_metric, variable_residuals, verlet_still_valid)
+                    metric_derivative, strain_radius, variable_curvature, variable_direction,
+                    variable_gradient, variable_metric, variable_residuals, verlet_still_valid)
 from .lbfgs import _dot, memory_slots, two_loop, update
 from .spheres import harmonic_lattice
-from .vector import all_finite, all_positive_finite, trial_point
+from .vector import all_finite, all_positive_finite, same_vector, trial_point
 
 #: status of :func:`sphere_lbfgs_step`
 DONE = 0
@@ -34,10 +34,6 @@ FALLBACK = 1
 
 _EPS = float(np.finfo(np.float64).eps)
 
-# the six metric entries (xx, yy, zz, yz, xz, xy) and their weights, as granular.cells.metric
-_ROWS = (0, 1, 2, 1, 0, 0)
-_COLS = (0, 1, 2, 2, 2, 1)
-_WEIGHTS = (1.0, 1.0, 1.0, 2.0, 2.0, 2.0)
 
 
 @jit
@@ -61,6 +57,11 @@ def sphere_evaluate(x, n, hr, diameters, epsilon, pair_i, pair_j, pair_shift, s0
     h, hinv, ginv, V, lam, Q = geometry(g)
     if not V > 0.0:
         return no_evaluation()
+    # contiguous, as the Python path hands them over (the values are the same)
+    h = np.ascontiguousarray(h)
+    hinv = np.ascontiguousarray(hinv)
+    ginv = np.ascontiguousarray(ginv)
+    Q = np.ascontiguousarray(Q)
     s = x[:n3].reshape((n, 3))
     if not verlet_still_valid(s, s0, h, h0inv, reach, margin):
         return no_evaluation()
@@ -96,11 +97,9 @@ def sphere_preconditioner(n, stiffness, n_contacts, bulk_x, g, ginv, hr, k0, sta
     lo = 1e-2 * static
     if lo > bulk:
         bulk = lo
-    # VariableCell.curvature: B = hr @ ginv @ hr; _WEIGHTS * bulk * d[_ROWS] * d[_COLS]
-    B = mm3(mm3(hr, ginv), hr)
+    c = variable_curvature(hr, ginv, bulk)   # VariableCell.curvature
     for k in range(6):
-        c = _WEIGHTS[k] * bulk * B[_ROWS[k], _ROWS[k]] * B[_COLS[k], _COLS[k]]
-        P[n3 + k] = 1.0 / c
+        P[n3 + k] = 1.0 / c[k]
     return P
 
 
@@ -111,20 +110,21 @@ def sphere_lbfgs_step(x, f0, g0, n, hr, diameters, epsilon, pair_i, pair_j, pair
                       c1, c2, value_noise_ulps, max_linesearch, expand, curvature_eps):
     """One L-BFGS iteration (see the module docstring); the pair update writes slot ``head``.
 
-    Returns ``(status, evaluations, D, xn, stored, gamma, <the evaluation at xn as
-    sphere_evaluate returns it>, fmax, stress)``, the last two the convergence check's
-    ``max_row_norm(forces)`` and ``max(variable_residuals(...))`` at ``xn``.  ``status``
-    :data:`FALLBACK`: nothing was changed.
+    Returns ``(status, evaluations, repeats, D, xn, stored, gamma, <the evaluation at xn as
+    sphere_evaluate returns it>, fmax, stress)``: ``repeats`` the trials equal to the previous
+    evaluation's point (the problem's cache answers those without counting them), the last two
+    the convergence check's ``max_row_norm(forces)`` and ``max(variable_residuals(...))`` at
+    ``xn``.  ``status`` :data:`FALLBACK`: nothing was changed.
     """
     n3 = 3 * n
     D = sphere_preconditioner(n, stiffness_x, n_contacts_x, bulk_x, g_x, ginv_x, hr, k0, static)
     ev = no_evaluation()
     if not all_positive_finite(D) or count == 0:
-        return FALLBACK, 0, D, x, False, 0.0, ev, 0.0, 0.0
+        return FALLBACK, 0, 0, D, x, False, 0.0, ev, 0.0, 0.0
     d = two_loop(S, Y, rho, memory_slots(head, count, S.shape[0]), g0, D)
     dphi0 = _dot(g0, d)
     if not (np.isfinite(dphi0) and dphi0 < 0.0):
-        return FALLBACK, 0, D, x, False, 0.0, ev, 0.0, 0.0
+        return FALLBACK, 0, 0, D, x, False, 0.0, ev, 0.0, 0.0
     # EnthalpyProblem.max_step: displacement and strain caps (no rotations)
     amax = np.inf
     if n:
@@ -140,7 +140,7 @@ def sphere_lbfgs_step(x, f0, g0, n, hr, diameters, epsilon, pair_i, pair_j, pair
         if v < amax:
             amax = v
     if not amax > 0.0:
-        return FALLBACK, 0, D, x, False, 0.0, ev, 0.0, 0.0
+        return FALLBACK, 0, 0, D, x, False, 0.0, ev, 0.0, 0.0
     alpha = amax if amax < alpha_scale else alpha_scale
     # LBFGS._line_search: lo starts at (0, x, f0, dphi0); hi unset
     eps_f = value_noise_ulps * _EPS * abs(f0)
@@ -149,6 +149,8 @@ def sphere_lbfgs_step(x, f0, g0, n, hr, diameters, epsilon, pair_i, pair_j, pair
     hi_alpha, hi_f, hi_dphi = 0.0, 0.0, 0.0
     width_prev = np.inf
     nev = 0
+    repeats = 0
+    seen = x   # the point of the problem's latest evaluation (its cache)
     while nev < max_linesearch:
         xt, at_lo = trial_point(x, d, alpha, lo_x)
         if alpha <= lo_alpha or at_lo or (have_hi and alpha >= hi_alpha):
@@ -157,13 +159,16 @@ def sphere_lbfgs_step(x, f0, g0, n, hr, diameters, epsilon, pair_i, pair_j, pair
                              reach, margin, pressure, T)
         ok_eval, ft, gt = ev[0], ev[1], ev[2]
         if not ok_eval:
-            return FALLBACK, 0, D, x, False, 0.0, ev, 0.0, 0.0
+            return FALLBACK, 0, 0, D, x, False, 0.0, ev, 0.0, 0.0
         nev += 1
+        if same_vector(seen, xt):
+            repeats += 1
+        seen = xt
         if not (np.isfinite(ft) and all_finite(gt)):
-            return FALLBACK, 0, D, x, False, 0.0, ev, 0.0, 0.0
+            return FALLBACK, 0, 0, D, x, False, 0.0, ev, 0.0, 0.0
         dphi = _dot(gt, d)
         if not np.isfinite(dphi):
-            return FALLBACK, 0, D, x, False, 0.0, ev, 0.0, 0.0
+            return FALLBACK, 0, 0, D, x, False, 0.0, ev, 0.0, 0.0
         armijo = ft <= f0 + c1 * alpha * dphi0
         accept = armijo and dphi >= c2 * dphi0
         value_ok = armijo or ft <= f0 + eps_f
@@ -182,7 +187,7 @@ def sphere_lbfgs_step(x, f0, g0, n, hr, diameters, epsilon, pair_i, pair_j, pair
             # EnthalpyProblem._core_residuals' two kernel calls, at xt
             fmax = max_row_norm(ev[7])
             cres = variable_residuals(hr, ev[10], ev[14], pressure, ev[15])
-            return DONE, nev, D, xt, stored, gamma, ev, fmax, cres.max()
+            return DONE, nev, repeats, D, xt, stored, gamma, ev, fmax, cres.max()
         # next trial
         if not have_hi:
             v = expand * alpha
@@ -208,4 +213,4 @@ def sphere_lbfgs_step(x, f0, g0, n, hr, diameters, epsilon, pair_i, pair_j, pair
             a_new = upper
         alpha = a_new
         width_prev = width
-    return FALLBACK, 0, D, x, False, 0.0, ev, 0.0, 0.0
+    return FALLBACK, 0, 0, D, x, False, 0.0, ev, 0.0, 0.0

@@ -90,7 +90,7 @@ class SphereStep:
             last["ginv"], last["h"], last["hinv"], self.k0, self.static, self.disp_num,
             self.strain_limit, mem.S, mem.Y, mem.rho, mem.head, mem.count, st.alpha_scale, prm.c1,
             prm.c2, prm.value_noise_ulps, prm.max_linesearch, prm.expand, prm.curvature_eps)
-        status, nev, D, xn, stored, gamma, e, fmax, stress = out
+        status, nev, repeats, D, xn, stored, gamma, e, fmax, stress = out
         if status != 0:
             return None
         (_, H, grad, energy, nc, fsum, bulk, forces, virial, stiffness, Dm, g, h, hinv, ginv, V) = e
@@ -105,7 +105,7 @@ class SphereStep:
         p_int = (virial[0, 0] + virial[1, 1] + virial[2, 2]) / (3.0 * V)
         core = dict(force=float(force_res), torque=0.0, stress=float(stress),
                     density=p._grain_volume / V, pressure_ratio=float(p_int / p.pressure), n_contacts=nc)
-        p.evaluations += nev
+        p.evaluations += nev - repeats   # a repeated point is the problem's cached evaluation
         p._last = dict(x=xn.copy(), xref=xn, value=float(H), gradient=grad,
                        ev=Evaluation(float(energy), forces, None, virial, nc, float(fsum), stiffness,
                                      float(bulk)),

@@ -237,8 +237,11 @@ class LBFGS(Optimizer):
                              f"(contact_preconditioner); {type(problem).__name__} has none")
         from .fused import SphereStep
 
+        # the compiled step is this class's step and line search; a subclass that changes
+        # either keeps the Python path
+        own = type(self).step is LBFGS.step and type(self)._line_search is LBFGS._line_search
         return _State(_Memory(self.params.memory, point.x.size),
-                      fused=SphereStep.build(problem, self.params))
+                      fused=SphereStep.build(problem, self.params) if own else None)
 
     def restore(self, problem: Problem, point: Point, snapshot: dict) -> _State:
         p = self.params
@@ -383,7 +386,7 @@ class LBFGS(Optimizer):
                 break  # the step is below the resolution of x
             ft, gt, finite = evaluate(problem, xt)
             nev += 1
-            dphi = float(gt @ d) if finite else np.nan
+            dphi = float(_kernels()._dot(gt, d)) if finite else np.nan   # the compiled step's dot
             finite = finite and np.isfinite(dphi)
             t = _Trial(alpha, xt, ft, gt, dphi, finite)
             last = t
