@@ -18,7 +18,7 @@ at 1e-10 is the same trajectory as the reference, cut where it first passes
 
 Each run is a separate subprocess (``--worker``) that first warms numba's
 kernels on a tiny copy of its scene, so JIT loading is outside the timings.
-Results are cached in ``/tmp/granular_evt/<scene>__<setting>.json``; a rerun
+Results are cached in ``runs/granular_evt/<scene>__<setting>.json``; a rerun
 only runs what is missing (``--force`` reruns), ``--replot`` only rewrites the
 tables and the figure.
 
@@ -46,7 +46,7 @@ for _v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_
 import numpy as np  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-CACHE = Path("/tmp/granular_evt")
+CACHE = Path(__file__).resolve().parents[1] / "runs" / "granular_evt"  # ignored by git
 FIGURE = ROOT / "docs" / "error_vs_time.png"
 PRESSURE = 1e-4
 TOL = 1e-10
