@@ -39,6 +39,7 @@ SWEEPS = {
     "paper_cubes_1600": "1600 cubes, variable cell (Fig. 5)",
     "paper_octahedral": "100 grains of the octahedral family s = 0…1 (Figs. 7, 8)",
     "paper_octahedral_400": "400 grains of the octahedral family s = 0…1 (Figs. 7, 8)",
+    "paper_octahedral_1600": "1600 grains of the octahedral family s = 0…1, the paper's N (Figs. 7, 8)",
     "paper_octahedral_ladder_200": "200 grains of the octahedral family, φ_J by a pressure ladder (Fig. 7b)",
     "paper_octahedral_ladder_deep_200": "200 grains of the octahedral family, ladder 1e-4 → 1e-8 Y (Fig. 7b)",
     "paper_tetrahedra_oscillatory_shear": "100 tetrahedra, oscillatory shear (Fig. 4)",
@@ -423,7 +424,7 @@ def comparison(data: dict) -> list[str]:
             f, ms(*stat(cub, "nematic.S2", amorph)) + (f" [{each}]" if each else "")
             + (f"; {ncry} of {len(cub)} crystallized" if cub else "") + iso)
         add("⟨Z_ff⟩ cubes", "≈ 2", f, ms(*stat(cub, "face-contacts.Z_ff", amorph), "{:.2f}"), with_wall=False)
-    for f in ("paper_octahedral", "paper_octahedral_400"):
+    for f in ("paper_octahedral", "paper_octahedral_400", "paper_octahedral_1600"):
         octa = get(f)
         for k, (sv, paper) in enumerate((("0.0", "≈ 0.6"), ("0.25", "≈ 0.6"), ("0.5", "≈ 0.6"),
                                          ("0.75", "linear rise from ≈ 0.6 at s = 0.5 …"), ("1.0", "… to ≈ 2"))):
@@ -475,12 +476,14 @@ NOTES = """## Notes
 
 * **What ran, and what did not.**  Tetrahedra at N = 100, 400 and 1600 (4 seeds each, the
   paper's sizes and seed count), cubes at 100, 400 and 1600 (4 seeds at 100 and 400; 8 at 1600, the paper's count),
-  the octahedral family at N = 100 and 400 (the paper: 1600, 8 seeds), jamming thresholds by
+  the octahedral family at N = 100 and 400 and, begun in session 5, at the paper's 1600 (its 8
+  seeds: the finished points are in the table), jamming thresholds by
   pressure ladders at N = 100 and 400 (tetrahedra) and 200 (family), the shear paths at 100
   (tetrahedra, as in the paper's Fig. 4) and 100, 400 and 1600 cubes (the paper: 1600).  All on
-  the 2-core development machine, two runs at a time, while other jobs ran.  The family at the
-  paper's N is specified and not run here: `examples/sweeps/paper_octahedral_1600.json` and
-  `paper_octahedral_ladder_1600.json` (`granular sweep … --dry-run` estimates 4 and 12 CPU-hours).
+  the 2-core development machine, two runs at a time, while other jobs ran.  At the paper's N,
+  `examples/sweeps/paper_octahedral_1600.json` was begun (≈ 2–5 CPU-minutes a point; the sweep
+  resumes the rest) and `paper_octahedral_ladder_1600.json` is specified, not run (`granular sweep …
+  --dry-run` estimates 12 CPU-hours).
   Residuals 1e-8 for hydrostatic runs, 1e-6 for shear steps; `convergence.max_wall_time_s`
   caps each run.
 * **φ_J against φ at p = 1e-4 Y.** The overlap-volume potential is soft at p = 1e-4 Y
