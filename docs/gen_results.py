@@ -506,10 +506,10 @@ NOTES = """## Notes
   (S2 = 0.88) — the paper's rise toward ≈ 2.  Face–face clusters span the cell in every s > 0.5
   packing and in none below, and percolate (wrap) in two of the seven non-crystalline ones —
   the paper's cluster percolation for s > 0.5 (pictures below).  At the paper's N = 1600 (the
-  points finished in session 5, seeds 1–2): ⟨Z_ff⟩ = 0.55–0.64 for s ≤ 0.5, 1.54–1.68 at s = 0.75
-  and 1.74 at s = 1 (the cube, the same run as `paper_cubes_1600` seed 1, bit for bit) — the
-  paper's plateau and rise, short of its ≈ 2 at s = 1 — with S2 = 0.14–0.18 for s ≤ 0.5 and
-  0.24–0.31 above; the largest face–face cluster holds at most 11 % of the grains and none
+  12 points finished in session 5, seeds 1–3): ⟨Z_ff⟩ = 0.55–0.64 for s ≤ 0.5, 1.54–1.68 at
+  s = 0.75 and 1.74, 1.95 at s = 1 (the cube: the same runs as `paper_cubes_1600` seeds 1 and 2,
+  bit for bit) — the paper's plateau and rise toward ≈ 2 — with S2 = 0.13–0.18 for s ≤ 0.5 and
+  0.24–0.44 above; the largest face–face cluster holds at most 17 % of the grains and none
   percolates (2 of 7 did at N = 400), so the paper's percolation above s = 0.5 is not seen at
   this N in these seeds.  At N = 100 the s = 0.75
   packings all crystallized (a small-cell artefact, as the paper reports for 100 cubes) and are
