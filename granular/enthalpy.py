@@ -235,8 +235,16 @@ class EnthalpyProblem:
         D = metric_derivative(lam, Q, hinv, np.ascontiguousarray(ev.virial), self.pressure, V, ginv, self.T)
         grad[self.sl_cell] = self.cell.gradient(D)
         self.evaluations += 1
+        return self.remember(x, H, grad, ev, D, g, h, hinv, ginv, V)
+
+    def remember(self, x, H, grad, ev, D, g, h, hinv, ginv, V, core=None) -> dict:
+        """Keep an evaluation at ``x`` as the latest (what :meth:`_evaluate` returns and the
+        preconditioner, step cap and check read); ``core``: its :meth:`_core_residuals`,
+        where they were computed with it."""
         self._last = dict(x=x.copy(), xref=x, value=H, gradient=grad, ev=ev, D=D, g=g, h=h, hinv=hinv,
                           ginv=ginv, V=V)
+        if core is not None:
+            self._last["core"] = core
         return self._last
 
     def value_and_gradient(self, x: np.ndarray):
@@ -392,15 +400,20 @@ class EnthalpyProblem:
         if core is not None:   # computed with the evaluation (granular.optimizers.fused)
             return dict(core)
         ev, V = e["ev"], e["V"]
-        fc = ev.contact_force_sum / ev.n_contacts if ev.n_contacts else 0.0
         fmax = float(max_row_norm(ev.forces))
-        force_res = fmax / fc if fc > 0 else (0.0 if fmax == 0 else np.inf)
-        torque_res = 0.0
-        if self.n_rot and ev.torques is not None:
-            tmax = float(max_row_norm(ev.torques))
-            torque_res = tmax / (fc * self._mean_radius) if fc > 0 else (0.0 if tmax == 0 else np.inf)
+        tmax = float(max_row_norm(ev.torques)) if self.n_rot and ev.torques is not None else None
         cres = self.cell.residuals(e["D"], e["g"], self.pressure, ginv=e["ginv"], volume=V)
         stress_res = float(cres.max()) if len(cres) else 0.0
+        return self.residuals_from(ev, V, fmax, tmax, stress_res)
+
+    def residuals_from(self, ev, V: float, fmax: float, tmax: float | None, stress_res: float) -> dict:
+        """:meth:`_core_residuals` from its kernel results: the largest grain force ``fmax`` and
+        torque ``tmax`` (``None`` without orientations) and the largest cell residual."""
+        fc = ev.contact_force_sum / ev.n_contacts if ev.n_contacts else 0.0
+        force_res = fmax / fc if fc > 0 else (0.0 if fmax == 0 else np.inf)
+        torque_res = 0.0
+        if tmax is not None:
+            torque_res = tmax / (fc * self._mean_radius) if fc > 0 else (0.0 if tmax == 0 else np.inf)
         if ev.n_contacts == 0:
             force_res = np.inf if self.cell.n_variables else force_res
         W = ev.virial

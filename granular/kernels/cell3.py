@@ -157,6 +157,12 @@ def _sym6(x, diag):
     return E
 
 
+#: the six strain variables' entries (xx, yy, zz, yz, xz, xy) and their weights in ``tr(·)``
+_ROWS6 = (0, 1, 2, 1, 0, 0)
+_COLS6 = (0, 1, 2, 2, 2, 1)
+_WEIGHTS6 = (1.0, 1.0, 1.0, 2.0, 2.0, 2.0)
+
+
 @jit
 def variable_metric(hr, xc):
     """``g = h_r (I + 2ε) h_r``, symmetrized (``0.5 (g + gᵀ)``)."""
@@ -202,11 +208,9 @@ def variable_residuals(hr, D, ginv, pressure, V):
     B = mm3(mm3(hr, ginv), hr)
     scale = 0.5 * pressure * V
     out = np.empty(6)
-    rows = (0, 1, 2, 1, 0, 0)
-    cols = (0, 1, 2, 2, 2, 1)
     for k in range(6):
-        a = rows[k]
-        b = cols[k]
+        a = _ROWS6[k]
+        b = _COLS6[k]
         out[k] = abs(A[a, b]) / (scale * np.sqrt(B[a, a] * B[b, b]))
     return out
 
@@ -222,10 +226,7 @@ def variable_curvature(hr, ginv, bulk):
     """``VariableCell.curvature``: ``w ∘ bulk ∘ B_aa B_bb`` at the six entries, ``B = h_r g⁻¹ h_r``
     (``((w·bulk)·B_aa)·B_bb``, the order of ``_WEIGHTS * bulk * d[_ROWS] * d[_COLS]``)."""
     B = mm3(mm3(hr, ginv), hr)
-    rows = (0, 1, 2, 1, 0, 0)
-    cols = (0, 1, 2, 2, 2, 1)
-    weights = (1.0, 1.0, 1.0, 2.0, 2.0, 2.0)
     out = np.empty(6)
     for k in range(6):
-        out[k] = weights[k] * bulk * B[rows[k], rows[k]] * B[cols[k], cols[k]]
+        out[k] = _WEIGHTS6[k] * bulk * B[_ROWS6[k], _ROWS6[k]] * B[_COLS6[k], _COLS6[k]]
     return out

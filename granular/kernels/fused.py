@@ -24,7 +24,7 @@ from .._numba import jit
 from .cell3 import (floored_inverse_stiffness, geometry, max_displacement, max_row_norm,
                     metric_derivative, strain_radius, variable_curvature, variable_direction,
                     variable_gradient, variable_metric, variable_residuals, verlet_still_valid)
-from .lbfgs import _dot, memory_slots, two_loop, update
+from .lbfgs import ACCEPT, UPPER, _dot, memory_slots, next_trial, trial_verdict, two_loop, update
 from .spheres import harmonic_lattice
 from .vector import all_finite, all_positive_finite, same_vector, trial_point
 
@@ -33,7 +33,6 @@ DONE = 0
 FALLBACK = 1
 
 _EPS = float(np.finfo(np.float64).eps)
-
 
 
 @jit
@@ -118,13 +117,12 @@ def sphere_lbfgs_step(x, f0, g0, n, hr, diameters, epsilon, pair_i, pair_j, pair
     """
     n3 = 3 * n
     D = sphere_preconditioner(n, stiffness_x, n_contacts_x, bulk_x, g_x, ginv_x, hr, k0, static)
-    ev = no_evaluation()
     if not all_positive_finite(D) or count == 0:
-        return FALLBACK, 0, 0, D, x, False, 0.0, ev, 0.0, 0.0
+        return FALLBACK, 0, 0, D, x, False, 0.0, no_evaluation(), 0.0, 0.0
     d = two_loop(S, Y, rho, memory_slots(head, count, S.shape[0]), g0, D)
     dphi0 = _dot(g0, d)
     if not (np.isfinite(dphi0) and dphi0 < 0.0):
-        return FALLBACK, 0, 0, D, x, False, 0.0, ev, 0.0, 0.0
+        return FALLBACK, 0, 0, D, x, False, 0.0, no_evaluation(), 0.0, 0.0
     # EnthalpyProblem.max_step: displacement and strain caps (no rotations)
     amax = np.inf
     if n:
@@ -140,7 +138,7 @@ def sphere_lbfgs_step(x, f0, g0, n, hr, diameters, epsilon, pair_i, pair_j, pair
         if v < amax:
             amax = v
     if not amax > 0.0:
-        return FALLBACK, 0, 0, D, x, False, 0.0, ev, 0.0, 0.0
+        return FALLBACK, 0, 0, D, x, False, 0.0, no_evaluation(), 0.0, 0.0
     alpha = amax if amax < alpha_scale else alpha_scale
     # LBFGS._line_search: lo starts at (0, x, f0, dphi0); hi unset
     eps_f = value_noise_ulps * _EPS * abs(f0)
@@ -159,29 +157,25 @@ def sphere_lbfgs_step(x, f0, g0, n, hr, diameters, epsilon, pair_i, pair_j, pair
                              reach, margin, pressure, T)
         ok_eval, ft, gt = ev[0], ev[1], ev[2]
         if not ok_eval:
-            return FALLBACK, 0, 0, D, x, False, 0.0, ev, 0.0, 0.0
+            return FALLBACK, 0, 0, D, x, False, 0.0, no_evaluation(), 0.0, 0.0
         nev += 1
         if same_vector(seen, xt):
             repeats += 1
         seen = xt
         if not (np.isfinite(ft) and all_finite(gt)):
-            return FALLBACK, 0, 0, D, x, False, 0.0, ev, 0.0, 0.0
+            return FALLBACK, 0, 0, D, x, False, 0.0, no_evaluation(), 0.0, 0.0
         dphi = _dot(gt, d)
         if not np.isfinite(dphi):
-            return FALLBACK, 0, 0, D, x, False, 0.0, ev, 0.0, 0.0
-        armijo = ft <= f0 + c1 * alpha * dphi0
-        accept = armijo and dphi >= c2 * dphi0
-        value_ok = armijo or ft <= f0 + eps_f
-        if not accept and value_ok and (2.0 * c1 - 1.0) * dphi0 >= dphi and dphi >= c2 * dphi0:
-            accept = True   # approximate Wolfe (Hager-Zhang)
-        if not accept:
-            if dphi >= 0.0 or not value_ok:
-                have_hi = True
-                hi_alpha, hi_f, hi_dphi = alpha, ft, dphi
-            else:
-                lo_alpha, lo_x, lo_f, lo_dphi = alpha, xt, ft, dphi
-                if not have_hi and alpha >= amax * (1.0 - 1e-12):
-                    accept = True   # at the cap, still descending
+            return FALLBACK, 0, 0, D, x, False, 0.0, no_evaluation(), 0.0, 0.0
+        verdict = trial_verdict(ft, dphi, alpha, f0, dphi0, c1, c2, eps_f)
+        accept = verdict == ACCEPT
+        if verdict == UPPER:
+            have_hi = True
+            hi_alpha, hi_f, hi_dphi = alpha, ft, dphi
+        elif not accept:
+            lo_alpha, lo_x, lo_f, lo_dphi = alpha, xt, ft, dphi
+            if not have_hi and alpha >= amax * (1.0 - 1e-12):
+                accept = True   # at the cap, still descending
         if accept:
             stored, gamma = update(x, xt, g0, gt, D, S, Y, rho, head, curvature_eps)
             # EnthalpyProblem._core_residuals' two kernel calls, at xt
@@ -193,24 +187,5 @@ def sphere_lbfgs_step(x, f0, g0, n, hr, diameters, epsilon, pair_i, pair_j, pair
             v = expand * alpha
             alpha = v if v < amax else amax
             continue
-        width = hi_alpha - lo_alpha
-        a_new = np.nan
-        if width > 0.66 * width_prev:
-            a_new = lo_alpha + 0.5 * width
-        elif hi_dphi >= 0.0 and hi_dphi > lo_dphi:
-            a_new = lo_alpha - lo_dphi * width / (hi_dphi - lo_dphi)
-        else:
-            curv = hi_f - lo_f - lo_dphi * width
-            if curv > 0.0:
-                a_new = lo_alpha - lo_dphi * width * width / (2.0 * curv)
-        if not np.isfinite(a_new):
-            a_new = lo_alpha + 0.5 * width
-        lower = lo_alpha + 1e-3 * width
-        if lower > a_new:
-            a_new = lower
-        upper = hi_alpha - 0.1 * width
-        if upper < a_new:
-            a_new = upper
-        alpha = a_new
-        width_prev = width
-    return FALLBACK, 0, 0, D, x, False, 0.0, ev, 0.0, 0.0
+        alpha, width_prev = next_trial(lo_alpha, lo_f, lo_dphi, hi_alpha, hi_f, hi_dphi, True, width_prev)
+    return FALLBACK, 0, 0, D, x, False, 0.0, no_evaluation(), 0.0, 0.0

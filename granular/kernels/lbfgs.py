@@ -114,3 +114,58 @@ def update(x, xn, g, gn, D, S, Y, rho, head, curvature_eps):
         t[i] = D[i] * y[i]
     rho[head] = 1.0 / sy
     return True, sy / _dot(y, t)
+
+
+#: :func:`trial_verdict`: accept the trial, make it the bracket's upper end, or its lower end
+ACCEPT = 0
+UPPER = 1
+LOWER = 2
+
+
+@jit
+def trial_verdict(ft, dphi, alpha, f0, dphi0, c1, c2, eps_f):
+    """What the line search makes of a finite trial ``φ(α) = ft``, ``φ'(α) = dphi``:
+    :data:`ACCEPT` on the Wolfe conditions (Armijo and weak curvature) or on the approximate
+    Wolfe conditions of Hager & Zhang where the value did not rise above its noise ``eps_f``;
+    else :data:`UPPER` where the slope is not negative or the value rose, :data:`LOWER`
+    otherwise (the caller accepts a lower end at the step cap)."""
+    armijo = ft <= f0 + c1 * alpha * dphi0
+    if armijo and dphi >= c2 * dphi0:
+        return ACCEPT
+    value_ok = armijo or ft <= f0 + eps_f
+    if value_ok and (2.0 * c1 - 1.0) * dphi0 >= dphi >= c2 * dphi0:
+        return ACCEPT
+    if dphi >= 0.0 or not value_ok:
+        return UPPER
+    return LOWER
+
+
+@jit
+def next_trial(lo_alpha, lo_f, lo_dphi, hi_alpha, hi_f, hi_dphi, hi_finite, width_prev):
+    """The next trial inside the bracket ``[lo, hi]`` and the bracket's width: bisection when
+    the bracket did not shrink by a third, a fifth of the way when ``hi`` is not finite, the
+    secant root of the slope when it brackets, the quadratic through ``(lo, lo', hi)``
+    otherwise; kept within ``[lo + 10⁻³ w, hi − 0.1 w]``."""
+    width = hi_alpha - lo_alpha
+    a_new = np.nan
+    if width > 0.66 * width_prev:
+        a_new = lo_alpha + 0.5 * width   # bracket did not shrink enough: bisect
+    elif not hi_finite:
+        a_new = lo_alpha + 0.2 * width
+    elif hi_dphi >= 0.0 and hi_dphi > lo_dphi:
+        a_new = lo_alpha - lo_dphi * width / (hi_dphi - lo_dphi)   # secant root of φ'
+    else:
+        # value rose while the slope stays negative: quadratic through (lo, lo', hi)
+        curv = hi_f - lo_f - lo_dphi * width
+        if curv > 0.0:
+            a_new = lo_alpha - lo_dphi * width * width / (2.0 * curv)
+    if not np.isfinite(a_new):
+        a_new = lo_alpha + 0.5 * width
+    # min(max(a_new, lo + 1e-3 w), hi - 0.1 w), as Python's min and max take them
+    lower = lo_alpha + 1e-3 * width
+    if lower > a_new:
+        a_new = lower
+    upper = hi_alpha - 0.1 * width
+    if upper < a_new:
+        a_new = upper
+    return a_new, width

@@ -48,6 +48,25 @@ def strict_part(ptr, idx, val, lower):
     return sptr, sidx, sval, diag
 
 
+@jit(inline=True)
+def _eliminate_column(z, j, ptr, idx, val, diag):
+    """Column ``j`` of a triangular solve: ``z_j /= d_j``, then ``z_i -= v z_j`` over the
+    column's strict entries in their stored order (three right-hand sides)."""
+    d = diag[j]
+    z0 = z[j, 0] / d
+    z1 = z[j, 1] / d
+    z2 = z[j, 2] / d
+    z[j, 0] = z0
+    z[j, 1] = z1
+    z[j, 2] = z2
+    for p in range(ptr[j], ptr[j + 1]):
+        i = idx[p]
+        v = val[p]
+        z[i, 0] -= v * z0
+        z[i, 1] -= v * z1
+        z[i, 2] -= v * z2
+
+
 @jit
 def lu_solve3(l_ptr, l_idx, l_val, l_diag, u_ptr, u_idx, u_val, u_diag, perm_r, perm_c, b):
     """``x = A⁻¹ b`` for ``Pr A Pc = L U`` (SuperLU's convention), ``b`` (n, 3).
@@ -65,36 +84,10 @@ def lu_solve3(l_ptr, l_idx, l_val, l_diag, u_ptr, u_idx, u_val, u_diag, perm_r, 
         z[r, 0] = b[i, 0]
         z[r, 1] = b[i, 1]
         z[r, 2] = b[i, 2]
-    # L z' = z, column by column
-    for j in range(n):
-        d = l_diag[j]
-        z0 = z[j, 0] / d
-        z1 = z[j, 1] / d
-        z2 = z[j, 2] / d
-        z[j, 0] = z0
-        z[j, 1] = z1
-        z[j, 2] = z2
-        for p in range(l_ptr[j], l_ptr[j + 1]):
-            i = l_idx[p]
-            v = l_val[p]
-            z[i, 0] -= v * z0
-            z[i, 1] -= v * z1
-            z[i, 2] -= v * z2
-    # U y = z', columns from the last
-    for j in range(n - 1, -1, -1):
-        d = u_diag[j]
-        z0 = z[j, 0] / d
-        z1 = z[j, 1] / d
-        z2 = z[j, 2] / d
-        z[j, 0] = z0
-        z[j, 1] = z1
-        z[j, 2] = z2
-        for p in range(u_ptr[j], u_ptr[j + 1]):
-            i = u_idx[p]
-            v = u_val[p]
-            z[i, 0] -= v * z0
-            z[i, 1] -= v * z1
-            z[i, 2] -= v * z2
+    for j in range(n):   # L z' = z, column by column
+        _eliminate_column(z, j, l_ptr, l_idx, l_val, l_diag)
+    for j in range(n - 1, -1, -1):   # U y = z', columns from the last
+        _eliminate_column(z, j, u_ptr, u_idx, u_val, u_diag)
     x = np.empty((n, 3))
     for i in range(n):
         r = perm_c[i]

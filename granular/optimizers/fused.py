@@ -95,21 +95,10 @@ class SphereStep:
             return None
         (_, H, grad, energy, nc, fsum, bulk, forces, virial, stiffness, Dm, g, h, hinv, ginv, V) = e
         V = float(V)
-        nc = int(nc)
-        # EnthalpyProblem._core_residuals at xn (the same expressions; torques: none)
-        fc = fsum / nc if nc else 0.0
-        fmax = float(fmax)
-        force_res = fmax / fc if fc > 0 else (0.0 if fmax == 0 else np.inf)
-        if nc == 0:
-            force_res = np.inf
-        p_int = (virial[0, 0] + virial[1, 1] + virial[2, 2]) / (3.0 * V)
-        core = dict(force=float(force_res), torque=0.0, stress=float(stress),
-                    density=p._grain_volume / V, pressure_ratio=float(p_int / p.pressure), n_contacts=nc)
+        ev = Evaluation(float(energy), forces, None, virial, int(nc), float(fsum), stiffness, float(bulk))
         p.evaluations += nev - repeats   # a repeated point is the problem's cached evaluation
-        p._last = dict(x=xn.copy(), xref=xn, value=float(H), gradient=grad,
-                       ev=Evaluation(float(energy), forces, None, virial, nc, float(fsum), stiffness,
-                                     float(bulk)),
-                       D=Dm, g=g, h=h, hinv=hinv, ginv=ginv, V=V, core=core)
+        p.remember(xn, float(H), grad, ev, Dm, g, h, hinv, ginv, V,
+                   core=p.residuals_from(ev, V, float(fmax), None, float(stress)))
         point.evaluations += nev
         st.D = D
         st.since_D = 1

@@ -140,10 +140,6 @@ class _Memory:
         self.head = (self.head + 1) % self.m
         self.count = min(self.count + 1, self.m)
 
-    def order(self) -> list[int]:
-        """Slots, oldest first."""
-        return [(self.head - self.count + k) % self.m for k in range(self.count)]
-
     def latest(self) -> int:
         return (self.head - 1) % self.m
 
@@ -169,12 +165,11 @@ class _Memory:
 
     def direction_with(self, g: np.ndarray, H0) -> np.ndarray:
         """``-H·g`` by the two-loop recursion with ``H0`` a callable (``H0(q)`` = ``H0·q``)."""
-        from ..kernels.lbfgs import two_loop_first, two_loop_second
-
-        slots = np.array(self.order(), dtype=np.int64)
-        q, a = two_loop_first(self.S, self.Y, self.rho, slots, g)
+        k = _kernels()
+        slots = k.memory_slots(self.head, self.count, self.m)
+        q, a = k.two_loop_first(self.S, self.Y, self.rho, slots, g)
         r = np.ascontiguousarray(H0(q), dtype=np.float64)
-        return two_loop_second(self.S, self.Y, self.rho, slots, r, a)
+        return k.two_loop_second(self.S, self.Y, self.rho, slots, r, a)
 
 
 class _Trial:
@@ -373,6 +368,7 @@ class LBFGS(Optimizer):
         ``None``; ``last`` is the latest evaluated trial.
         """
         p = self.params
+        k = _kernels()
         c1, c2 = p.c1, p.c2
         eps_f = p.value_noise_ulps * _EPS * abs(f0)
         lo = _Trial(0.0, x, f0, None, dphi0, True)
@@ -386,18 +382,16 @@ class LBFGS(Optimizer):
                 break  # the step is below the resolution of x
             ft, gt, finite = evaluate(problem, xt)
             nev += 1
-            dphi = float(_kernels()._dot(gt, d)) if finite else np.nan   # the compiled step's dot
+            dphi = float(k._dot(gt, d)) if finite else np.nan   # the compiled step's dot
             finite = finite and np.isfinite(dphi)
             t = _Trial(alpha, xt, ft, gt, dphi, finite)
             last = t
             if finite:
-                armijo = ft <= f0 + c1 * alpha * dphi0
-                if armijo and dphi >= c2 * dphi0:
+                # the verdict and the next trial are kernels the compiled sphere step shares
+                verdict = k.trial_verdict(ft, dphi, alpha, f0, dphi0, c1, c2, eps_f)
+                if verdict == k.ACCEPT:
                     return True, t, None, t, nev
-                value_ok = armijo or ft <= f0 + eps_f
-                if value_ok and (2.0 * c1 - 1.0) * dphi0 >= dphi >= c2 * dphi0:
-                    return True, t, None, t, nev  # approximate Wolfe (Hager-Zhang)
-                if dphi >= 0.0 or not value_ok:
+                if verdict == k.UPPER:
                     hi = t
                 else:
                     lo = t
@@ -411,23 +405,6 @@ class LBFGS(Optimizer):
             if hi is None:
                 alpha = min(amax, p.expand * alpha)
                 continue
-            width = hi.alpha - lo.alpha
-            a_new = np.nan
-            if width > 0.66 * width_prev:
-                a_new = lo.alpha + 0.5 * width  # bracket did not shrink enough: bisect
-            elif not hi.finite:
-                a_new = lo.alpha + 0.2 * width
-            elif hi.dphi >= 0.0 and hi.dphi > lo.dphi:
-                # secant root of the directional derivative
-                a_new = lo.alpha - lo.dphi * width / (hi.dphi - lo.dphi)
-            else:
-                # value rose while the slope stays negative: quadratic through (lo, lo', hi)
-                curv = hi.f - lo.f - lo.dphi * width
-                if curv > 0.0:
-                    a_new = lo.alpha - lo.dphi * width * width / (2.0 * curv)
-            if not np.isfinite(a_new):
-                a_new = lo.alpha + 0.5 * width
-            a_new = min(max(a_new, lo.alpha + 1e-3 * width), hi.alpha - 0.1 * width)
-            alpha = a_new
-            width_prev = width
+            alpha, width_prev = k.next_trial(lo.alpha, lo.f, lo.dphi, hi.alpha, hi.f,
+                                             hi.dphi, hi.finite, width_prev)
         return False, None, (lo if lo.alpha > 0.0 else None), last, nev
