@@ -114,7 +114,7 @@ def test_resume_of_a_checkpoint_without_cpu_time(tmp_path):
     """A file written before CPU time was recorded resumes, and says its CPU time is unknown."""
     import h5py
 
-    spec = write_json(tmp_path / "spec.json", sphere_spec(32, 32, seed=7, pressure=1e-3,
+    spec = write_json(tmp_path / "spec.json", sphere_spec(100, 100, seed=7, pressure=1e-4,
                                                           output={"checkpoint_interval_s": 0.2}))
     killed = tmp_path / "r.h5"
     _kill_mid_run(spec, killed, 1)
@@ -129,8 +129,9 @@ def test_resume_of_a_checkpoint_without_cpu_time(tmp_path):
 
 
 def test_kill_and_resume_small(tmp_path):
-    """64 spheres, checkpoints every 0.2 s (~2-3 s of minimization)."""
-    spec = sphere_spec(32, 32, seed=7, pressure=1e-3, output={"checkpoint_interval_s": 0.2})
+    """200 spheres, checkpoints every 0.2 s (~2-3 s of minimization; 64 spheres at p = 1e-3 now
+    jam in 0.15 s, before a second checkpoint)."""
+    spec = sphere_spec(100, 100, seed=7, pressure=1e-4, output={"checkpoint_interval_s": 0.2})
     _kill_and_resume(tmp_path, spec, n_checkpoints=2)
 
 
