@@ -385,7 +385,7 @@ class Run:
         (the observers have seen it); returns ``(OptimizeResult, stop reason or None)``."""
         rec = self.record
         reason = None
-        opt = self.sim.optimizer.iterate(problem, x0, max_iterations=self.spec.convergence.max_iterations,
+        opt = self.sim.optimizer.iterate(problem, x0, max_iterations=self.spec.convergence.iteration_limit(self.spec.n_grains),
                                          resume=opt_state)
         try:
             for info in opt:

@@ -170,8 +170,31 @@ class ConvergenceSpec(Strict):
                          "contact force (× mean interaction radius).")
     stress: float = Field(1e-8, gt=0, description="Largest cell residual: |σ_net,ij|/p for each free "
                           "metric entry (|p_int/p - 1| for a fixed-shape cell).")
-    max_iterations: int = Field(200_000, gt=0)
+    max_iterations: Union[Annotated[int, Field(gt=0)], Literal["auto"]] = Field(
+        "auto", description="Most optimizer iterations of one minimization (each stage of a protocol). "
+        "\"auto\": max(200 000, 100 N) for N grains, since the iterations to jam grow with N "
+        "(docs/performance.md, \"Iterations against N\").")
     max_wall_time_s: float | None = Field(None, gt=0, description="Stop (not converged) after this long.")
+
+    def iteration_limit(self, n_grains: int) -> int:
+        """``max_iterations`` for a scene of ``n_grains`` grains (``"auto"`` resolved)."""
+        if self.max_iterations == "auto":
+            return auto_iteration_limit(n_grains)
+        return int(self.max_iterations)
+
+
+#: The automatic iteration limit (``convergence.max_iterations = "auto"``): at least
+#: :data:`AUTO_ITERATIONS_MIN`, and :data:`AUTO_ITERATIONS_PER_GRAIN` per grain.  Until
+#: December 2026 the default was a fixed 200 000, which stops a 12 800-sphere jam
+#: (docs/performance.md); for N ≤ 2000 the two are the same limit, so older run files of
+#: such scenes resume under the new default.
+AUTO_ITERATIONS_MIN = 200_000
+AUTO_ITERATIONS_PER_GRAIN = 100
+
+
+def auto_iteration_limit(n_grains: int) -> int:
+    """``max(AUTO_ITERATIONS_MIN, AUTO_ITERATIONS_PER_GRAIN × n_grains)``."""
+    return max(AUTO_ITERATIONS_MIN, AUTO_ITERATIONS_PER_GRAIN * int(n_grains))
 
 
 class LimitsSpec(Strict):
@@ -362,11 +385,15 @@ def same_spec(stored: Any, spec: "RunSpec", source: str = "stored spec") -> str 
     if stored == mine or stored == spec.model_dump(mode="json"):
         return None
     try:
-        theirs = RunSpec.from_stored(stored, source=source).stored_data()
+        theirs_spec = RunSpec.from_stored(stored, source=source)
+        theirs = theirs_spec.stored_data()
     except SpecError as exc:
         return f"the stored spec is not valid: {str(exc).splitlines()[0]}"
     except ValueError as exc:  # a mesh file of an older run that cannot be read
         return f"the stored spec cannot be built: {' '.join(str(exc).split())}"
+    # the iteration limit as it applies ("auto" and the integer it stands for are one run)
+    theirs["convergence"]["max_iterations"] = theirs_spec.convergence.iteration_limit(theirs_spec.n_grains)
+    mine["convergence"]["max_iterations"] = spec.convergence.iteration_limit(spec.n_grains)
     return _first_difference(theirs, mine)
 
 

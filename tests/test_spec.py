@@ -520,3 +520,63 @@ def test_sweep_point_written_before_nested_defaults_is_not_a_mismatch(tmp_path):
     with h5py.File(path, "a") as f:
         f.attrs["spec"] = json.dumps({**old, "seed": -1})            # no longer a valid spec
     assert point_status(path, spec) == "mismatch"
+
+
+# -- the iteration limit: "auto" grows with N (issue #13, goal 4) ----------------------------
+def _with_counts(n_small: int, n_large: int, **convergence) -> dict:
+    data = copy.deepcopy(SPHERES)
+    data["grains"][0]["count"] = n_small
+    data["grains"][1]["count"] = n_large
+    if convergence:
+        data["convergence"] = convergence
+    return data
+
+
+def test_iteration_limit_auto_grows_with_the_scene():
+    from granular.spec import AUTO_ITERATIONS_MIN, AUTO_ITERATIONS_PER_GRAIN
+
+    small = RunSpec.from_data(_with_counts(32, 32))
+    assert small.convergence.max_iterations == "auto"
+    assert small.convergence.iteration_limit(small.n_grains) == AUTO_ITERATIONS_MIN == 200_000
+    big = RunSpec.from_data(_with_counts(6400, 6400))
+    assert big.convergence.iteration_limit(big.n_grains) == AUTO_ITERATIONS_PER_GRAIN * 12_800 == 1_280_000
+    fixed = RunSpec.from_data(_with_counts(6400, 6400, max_iterations=5000))
+    assert fixed.convergence.iteration_limit(fixed.n_grains) == 5000
+    # "auto" is kept as written (a file stores what the user asked for)
+    assert json.loads(big.to_json())["convergence"]["max_iterations"] == "auto"
+
+
+@pytest.mark.parametrize("bad", ["Auto", "100", True, 0, -5, 2.5, None, [100]])
+def test_iteration_limit_refuses_what_is_not_an_integer_or_auto(bad):
+    with pytest.raises(SpecError, match=r"convergence\.max_iterations"):
+        RunSpec.from_data(_with_counts(4, 4, max_iterations=bad))
+
+
+def test_iteration_limit_auto_is_the_old_default_for_older_files():
+    """A file written when the default was a fixed 200 000 is a run of the same spec where
+    "auto" means 200 000 (N ≤ 2000), and not where it means more (the runs differ)."""
+    from granular.spec import same_spec
+
+    for counts, same in (((32, 32), True), ((1000, 1000), True), ((1500, 1500), False)):
+        spec = RunSpec.from_data(_with_counts(*counts))
+        old = json.loads(spec.stored_json())
+        old["convergence"]["max_iterations"] = 200_000          # as files stored the old default
+        diff = same_spec(json.dumps(old), spec)
+        assert (diff is None) == same, (counts, diff)
+        if not same:
+            assert diff.startswith("convergence.max_iterations"), diff
+        explicit = RunSpec.from_data(_with_counts(*counts, max_iterations=200_000))
+        assert same_spec(json.dumps(old), explicit) is None
+
+
+def test_run_stops_at_the_auto_limit(monkeypatch):
+    """The loop takes the resolved limit: with the minimum made 3 and 1 per grain, 8 grains
+    stop after 8 iterations, not converged."""
+    from granular import spec as spec_module
+    from granular.simulation import Simulation
+
+    monkeypatch.setattr(spec_module, "AUTO_ITERATIONS_MIN", 3)
+    monkeypatch.setattr(spec_module, "AUTO_ITERATIONS_PER_GRAIN", 1)
+    result = Simulation(_with_counts(4, 4)).run()
+    assert result.summary["iterations"] == 8
+    assert not result.summary["converged"]
