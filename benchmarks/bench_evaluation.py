@@ -1,7 +1,8 @@
 """Cost of one enthalpy evaluation near jamming, and of the Verlet-list rebuild.
 
 For each shape, jams N grains loosely (residuals 1e-3, from φ0 = 0.001 at
-p = 1e-4 Y; the state is cached in /tmp) and then times, one core, medians of
+p = 1e-4 Y; the state is cached in ``runs/bench_states/`` of the repository, which git
+ignores) and then times, one core, medians of
 repeats:
 
 * one full evaluation of H and its gradient (rotations, pair loop with
@@ -23,6 +24,9 @@ from pathlib import Path
 
 import numpy as np
 
+#: Where the loosely jammed states are kept between runs (inside the repository, ignored by git).
+CACHE = Path(__file__).resolve().parents[1] / "runs" / "bench_states"
+
 
 def shape_entry(token: str) -> dict:
     if token.startswith("octahedral:"):
@@ -36,7 +40,8 @@ def near_jammed(token: str, n: int, seed: int = 1):
     from granular.io.hdf5 import read_state
     from granular.simulation import Simulation
 
-    path = Path(f"/tmp/granular_bench_{token.replace(':', '_')}_{n}_{seed}.h5")
+    path = CACHE / f"{token.replace(':', '_')}_{n}_{seed}.h5"
+    path.parent.mkdir(parents=True, exist_ok=True)
     spec = {"seed": seed, "grains": [{"shape": shape_entry(token), "count": n}],
             "stress": {"pressure": 1e-4}, "convergence": {"force": 1e-3, "stress": 1e-3}}
     if token == "sphere":

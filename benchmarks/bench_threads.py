@@ -12,7 +12,7 @@ Usage::
     python benchmarks/bench_threads.py --states jammed:tetrahedron:1600 random:cube:1600 \\
         random:cube:12800 --threads 1 2
 
-``jammed:SHAPE:N`` is the loosely jammed state of ``bench_evaluation.py`` (cached in /tmp);
+``jammed:SHAPE:N`` is the loosely jammed state of ``bench_evaluation.py`` (cached in ``runs/bench_states/``);
 ``random:SHAPE:N`` a random overlapping configuration at φ = 0.62 (``scaling.py``; ``sphere``:
 the bidisperse spheres, whose pair loop is parallel from ``--parallel-spheres-from`` pairs).
 Idle OpenMP threads are made passive (``OMP_WAIT_POLICY=PASSIVE``, as ``granular run`` does).
