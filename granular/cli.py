@@ -209,6 +209,24 @@ _COMMAND_MODULES = ("granular.sweep.cli", "granular.export.cli")
 
 
 def main(argv=None) -> int:
+    from ._interrupt import installed
+
+    # the imports are inside the handled block: Ctrl-C while pydantic, numpy or a plugin
+    # loads exits 130 like any other, without a traceback
+    try:
+        with installed():
+            return _main(argv)
+    except KeyboardInterrupt:
+        print("granular: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except SystemError as exc:
+        if _interrupted(exc):
+            print("granular: interrupted", file=sys.stderr)
+            return EXIT_INTERRUPTED
+        raise
+
+
+def _main(argv) -> int:
     from .io.hdf5 import RunFileError
     from .registry import RegistryError
     from .spec import SpecError

@@ -24,6 +24,7 @@ from typing import Callable, Iterator
 
 import numpy as np
 
+from ._interrupt import check as check_interrupt
 from .io import hdf5
 from .record import (RunFile, RunRecord, Totals, analysis_scalars, check_same_spec, read_record,
                      read_result, run_summary, stage_result)
@@ -389,6 +390,7 @@ class Run:
                                          resume=opt_state)
         try:
             for info in opt:
+                check_interrupt()   # a Ctrl-C the interpreter dropped (granular._interrupt)
                 rec.totals.iterations = self.base_iterations + info.iteration
                 rec.totals.evaluations = self.base_evaluations + problem.evaluations
                 ev = Iteration(k, stage.label, problem, info, rec.totals.iterations,

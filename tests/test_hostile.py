@@ -472,6 +472,52 @@ def test_interrupt_exits_130(monkeypatch, capsys):
         assert rc == 130 and "interrupted" in err and "SystemError" not in err
 
 
+def test_interrupt_while_the_command_imports(monkeypatch, capsys):
+    """Ctrl-C while the command's modules load (pydantic, numpy, h5py: the first half second of
+    a run) exits 130 with one line; it printed a traceback (the imports were outside the
+    handled block)."""
+    import granular.cli as gcli
+
+    class Interrupting:
+        def find_spec(self, name, path=None, target=None):
+            if name == "granular.io.hdf5":
+                raise KeyboardInterrupt
+            return None
+
+    monkeypatch.delitem(sys.modules, "granular.io.hdf5")
+    monkeypatch.setattr(sys, "meta_path", [Interrupting(), *sys.meta_path])
+    rc = gcli.main(["validate", "x.json"])
+    err = capsys.readouterr().err
+    assert rc == 130 and err.strip() == "granular: interrupted"
+
+
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
+def test_an_interrupt_python_dropped_stops_the_run_at_the_next_iteration():
+    """A KeyboardInterrupt raised inside a finalizer is printed as "Exception ignored" and
+    dropped by Python (numba runs many finalizers while it compiles).  Under the command
+    line's handler the interrupt is also recorded, and the run loop raises it at the next
+    iteration; without the handler (granular used from Python) nothing is recorded."""
+    import gc
+    import signal as _signal
+
+    from granular import _interrupt
+    from granular.simulation import Simulation
+
+    class Finalized:
+        def __del__(self):
+            _interrupt._handler(_signal.SIGINT, None)   # what SIGINT does when it lands here
+
+    spec = sphere_spec(4, 4, convergence={"max_iterations": 50})
+    with _interrupt.installed():
+        Finalized()        # its __del__ raises; Python drops the exception
+        gc.collect()
+        with pytest.raises(KeyboardInterrupt):
+            Simulation(spec).run()
+    assert _signal.getsignal(_signal.SIGINT) is _signal.default_int_handler
+    result = Simulation(spec).run()              # outside: check() is a no-op
+    assert result.summary["iterations"] == 50
+
+
 @pytest.mark.parametrize("delay", [2.0, 4.0])
 def test_ctrl_c_during_a_polyhedron_run(tmp_path, delay):
     # a run of minutes (400 grains to 1e-12 from φ0 = 0.001), so the interrupt always lands
