@@ -220,6 +220,9 @@ def main(argv=None) -> int:
         print("granular: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
     except SystemError as exc:
+        # Ctrl-C while a compiled kernel runs: the KeyboardInterrupt is set while the
+        # kernel's C wrapper returns a result, and CPython reports it as a SystemError
+        # whose cause is the KeyboardInterrupt
         if _interrupted(exc):
             print("granular: interrupted", file=sys.stderr)
             return EXIT_INTERRUPTED
@@ -227,6 +230,7 @@ def main(argv=None) -> int:
 
 
 def _main(argv) -> int:
+    """The command; an interrupt (plain or as a SystemError) is :func:`main`'s to report."""
     from .io.hdf5 import RunFileError
     from .registry import RegistryError
     from .spec import SpecError
@@ -237,17 +241,6 @@ def _main(argv) -> int:
     except (SpecError, RunFileError, RegistryError, ValueError, OSError) as exc:
         print(f"granular: error: {_one_line(exc)}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    except KeyboardInterrupt:
-        print("granular: interrupted", file=sys.stderr)
-        return EXIT_INTERRUPTED
-    except SystemError as exc:
-        # Ctrl-C while a compiled kernel runs: the KeyboardInterrupt is set while the
-        # kernel's C wrapper returns a result, and CPython reports it as a SystemError
-        # whose cause is the KeyboardInterrupt
-        if _interrupted(exc):
-            print("granular: interrupted", file=sys.stderr)
-            return EXIT_INTERRUPTED
-        raise
     except MemoryError:
         print("granular: error: out of memory (is a size in the spec or the arguments absurd?)",
               file=sys.stderr)
