@@ -27,8 +27,11 @@ def _handler(signum, frame):
 
 @contextlib.contextmanager
 def installed():
-    """Record SIGINT (and raise it) while the block runs; a no-op outside the main thread."""
-    if threading.current_thread() is not threading.main_thread():
+    """Record SIGINT (and raise it) while the block runs.  A no-op outside the main thread,
+    and where SIGINT is ignored (a job started in the background or under ``nohup``: it is
+    meant not to stop on Ctrl-C)."""
+    if (threading.current_thread() is not threading.main_thread()
+            or signal.getsignal(signal.SIGINT) in (signal.SIG_IGN, None)):
         yield
         return
     _requested.clear()

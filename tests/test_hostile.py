@@ -508,14 +508,25 @@ def test_an_interrupt_python_dropped_stops_the_run_at_the_next_iteration():
             _interrupt._handler(_signal.SIGINT, None)   # what SIGINT does when it lands here
 
     spec = sphere_spec(4, 4, convergence={"max_iterations": 50})
-    with _interrupt.installed():
-        Finalized()        # its __del__ raises; Python drops the exception
-        gc.collect()
-        with pytest.raises(KeyboardInterrupt):
-            Simulation(spec).run()
-    assert _signal.getsignal(_signal.SIGINT) is _signal.default_int_handler
-    result = Simulation(spec).run()              # outside: check() is a no-op
-    assert result.summary["iterations"] == 50
+    before = _signal.getsignal(_signal.SIGINT)
+    try:
+        # as under a terminal (a test runner started in the background inherits SIGINT ignored)
+        _signal.signal(_signal.SIGINT, _signal.default_int_handler)
+        with _interrupt.installed():
+            assert _signal.getsignal(_signal.SIGINT) is _interrupt._handler
+            Finalized()        # its __del__ raises; Python drops the exception
+            gc.collect()
+            with pytest.raises(KeyboardInterrupt):
+                Simulation(spec).run()
+        assert _signal.getsignal(_signal.SIGINT) is _signal.default_int_handler   # restored
+        result = Simulation(spec).run()              # outside: check() is a no-op
+        assert result.summary["iterations"] == 50
+        # where SIGINT is ignored (nohup, a background job) the handler is not installed
+        _signal.signal(_signal.SIGINT, _signal.SIG_IGN)
+        with _interrupt.installed():
+            assert _signal.getsignal(_signal.SIGINT) is _signal.SIG_IGN
+    finally:
+        _signal.signal(_signal.SIGINT, before)
 
 
 @pytest.mark.parametrize("delay", [2.0, 4.0])
