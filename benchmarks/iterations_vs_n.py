@@ -7,7 +7,9 @@ the seed replaced, on one thread, under the spec's own iteration limit (``"auto"
 evaluations, converged, CPU and wall seconds, φ, load); ``--fit`` reads such lines (files or
 standard input) and fits ``iterations ∝ N^a`` by least squares on ``log`` of the per-N mean
 over seeds, with the standard error of ``a`` from the residuals and, beside it, the range of
-``a`` over the fits that leave one N out (a systematic: how much one size moves it).
+``a`` over the fits that leave one N out (a systematic: how much one size moves it).  Runs
+that stopped unconverged (at the iteration limit) are left out and counted
+(``unconverged_left_out``): a count above zero means the exponent is biased low.
 
 Usage::
 
@@ -63,9 +65,13 @@ def run_one(n: int, seed: int, max_iterations=None) -> dict:
 def fit(rows: list[dict], lo: int, hi: int) -> dict:
     """``a`` of iterations ∝ N^a over the per-N means of converged runs with lo ≤ N ≤ hi."""
     by_n: dict[int, list[int]] = {}
+    unconverged = 0
     for r in rows:
-        if r["converged"] and lo <= r["n"] <= hi:
-            by_n.setdefault(r["n"], []).append(r["iterations"])
+        if lo <= r["n"] <= hi:
+            if r["converged"]:
+                by_n.setdefault(r["n"], []).append(r["iterations"])
+            else:
+                unconverged += 1
     ns = np.array(sorted(by_n), dtype=float)
     if len(ns) < 2:
         raise SystemExit(f"need converged runs at two or more sizes in [{lo}, {hi}], have {len(ns)}")
@@ -74,6 +80,7 @@ def fit(rows: list[dict], lo: int, hi: int) -> dict:
     A = np.vstack([x, np.ones_like(x)]).T
     (a, b), *_ = np.linalg.lstsq(A, y, rcond=None)
     out = {"sizes": ns.astype(int).tolist(), "seeds_per_size": [len(by_n[int(n)]) for n in ns],
+           "unconverged_left_out": unconverged,
            "mean_iterations": [round(float(m)) for m in means], "exponent": float(a)}
     if len(ns) > 2:
         resid = y - A @ np.array([a, b])

@@ -34,14 +34,8 @@ def _problem(annotation: Any, value: Any) -> str | None:
         args = typing.get_args(annotation)
         if value is None and type(None) in args:
             return None
-        members = [a for a in args if a is not type(None)]
-        problems = [_literal_problem(a, value) if typing.get_origin(a) is Literal else _problem(a, value)
-                    for a in members]
-        if any(p is None for p in problems):
-            return None
-        if any(typing.get_origin(a) is Literal for a in members):
-            return f"expected {' or '.join(_describe(a) for a in members)}, got {_show(value)}"
-        return problems[0]
+        problems = [_problem(a, value) for a in args if a is not type(None)]
+        return None if any(p is None for p in problems) else problems[0]
     if origin in (list, tuple, set, frozenset):
         if not isinstance(value, (list, tuple)):
             return None  # pydantic says what is wrong
@@ -68,25 +62,6 @@ def _problem(annotation: Any, value: Any) -> str | None:
             return f"expected {kind}, got the string {_show(value)} (write the number without quotes)"
         return None
     return None
-
-
-def _describe(annotation: Any) -> str:
-    """What a value of ``annotation`` is, in words (for a union's message)."""
-    origin = typing.get_origin(annotation)
-    if origin is Annotated:
-        return _describe(typing.get_args(annotation)[0])
-    if origin is Literal:
-        return " or ".join(_show(v) for v in typing.get_args(annotation))
-    return {int: "an integer", float: "a number", bool: "true or false", str: "a string"}.get(
-        annotation, getattr(annotation, "__name__", str(annotation)))
-
-
-def _literal_problem(annotation: Any, value: Any) -> str | None:
-    """A literal member of a union (``int | Literal["auto"]``) takes only its own values,
-    so that the union's other members decide what a wrong value is told."""
-    if any(type(value) is type(v) and value == v for v in typing.get_args(annotation)):
-        return None
-    return "expected " + " or ".join(_show(v) for v in typing.get_args(annotation))
 
 
 def _show(value: Any) -> str:

@@ -176,6 +176,23 @@ class ConvergenceSpec(Strict):
         "(docs/performance.md, \"Iterations against N\").")
     max_wall_time_s: float | None = Field(None, gt=0, description="Stop (not converged) after this long.")
 
+    @field_validator("max_iterations", mode="before")
+    @classmethod
+    def _positive_integer_or_auto(cls, value):
+        # one message for every wrong value (pydantic's would name its union members)
+        if isinstance(value, str) and value == "auto":
+            return value
+        if (isinstance(value, int) and not isinstance(value, bool) and value > 0) or (
+                isinstance(value, float) and value.is_integer() and value > 0):
+            return int(value)
+        import json as _json
+
+        try:
+            shown = _json.dumps(value)
+        except (TypeError, ValueError):
+            shown = repr(value)
+        raise ValueError(f'expected a positive integer or "auto", got {shown[:40]}')
+
     def iteration_limit(self, n_grains: int) -> int:
         """``max_iterations`` for a scene of ``n_grains`` grains (``"auto"`` resolved)."""
         if self.max_iterations == "auto":

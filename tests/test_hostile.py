@@ -484,7 +484,7 @@ def test_interrupt_while_the_command_imports(monkeypatch, capsys):
                 raise KeyboardInterrupt
             return None
 
-    monkeypatch.delitem(sys.modules, "granular.io.hdf5")
+    monkeypatch.delitem(sys.modules, "granular.io.hdf5", raising=False)
     monkeypatch.setattr(sys, "meta_path", [Interrupting(), *sys.meta_path])
     rc = gcli.main(["validate", "x.json"])
     err = capsys.readouterr().err
@@ -521,6 +521,19 @@ def test_an_interrupt_python_dropped_stops_the_run_at_the_next_iteration():
         assert _signal.getsignal(_signal.SIGINT) is _signal.default_int_handler   # restored
         result = Simulation(spec).run()              # outside: check() is a no-op
         assert result.summary["iterations"] == 50
+        # dropped after the last iteration (analyses, writing): raised when the command ends
+        with pytest.raises(KeyboardInterrupt):
+            with _interrupt.installed():
+                Simulation(spec).run()
+                Finalized()
+                gc.collect()
+        # a second Ctrl-C while the first is being recorded records it again (no lock to hang on)
+        with pytest.raises(KeyboardInterrupt):
+            with _interrupt.installed():
+                try:
+                    _interrupt._handler(_signal.SIGINT, None)
+                except KeyboardInterrupt:
+                    _interrupt._handler(_signal.SIGINT, None)
         # where SIGINT is ignored (nohup, a background job) the handler is not installed
         _signal.signal(_signal.SIGINT, _signal.SIG_IGN)
         with _interrupt.installed():

@@ -546,10 +546,19 @@ def test_iteration_limit_auto_grows_with_the_scene():
     assert json.loads(big.to_json())["convergence"]["max_iterations"] == "auto"
 
 
-@pytest.mark.parametrize("bad", ["Auto", "100", True, 0, -5, 2.5, None, [100]])
-def test_iteration_limit_refuses_what_is_not_an_integer_or_auto(bad):
-    with pytest.raises(SpecError, match=r"convergence\.max_iterations"):
+@pytest.mark.parametrize("bad, shown", [("Auto", '"Auto"'), ("100", '"100"'), (True, "true"), (0, "0"),
+                                        (-5, "-5"), (2.5, "2.5"), (None, "null"), ([100], "[100]")])
+def test_iteration_limit_refuses_what_is_not_an_integer_or_auto(bad, shown):
+    """One line per wrong value, naming the field and what it takes."""
+    with pytest.raises(SpecError) as info:
         RunSpec.from_data(_with_counts(4, 4, max_iterations=bad))
+    lines = str(info.value).splitlines()
+    assert lines[1:] == [f'  convergence.max_iterations: expected a positive integer or "auto", got {shown}']
+
+
+def test_iteration_limit_takes_integral_numbers():
+    assert RunSpec.from_data(_with_counts(4, 4, max_iterations=1e5)).convergence.max_iterations == 100_000
+    assert RunSpec.from_data(_with_counts(4, 4, max_iterations=7)).convergence.max_iterations == 7
 
 
 def test_iteration_limit_auto_is_the_old_default_for_older_files():
