@@ -506,12 +506,13 @@ NOTES = """## Notes
   (S2 = 0.88) — the paper's rise toward ≈ 2.  Face–face clusters span the cell in every s > 0.5
   packing and in none below, and percolate (wrap) in two of the seven non-crystalline ones —
   the paper's cluster percolation for s > 0.5 (pictures below).  At the paper's N = 1600 (the
-  12 points finished in session 5, seeds 1–3): ⟨Z_ff⟩ = 0.55–0.64 for s ≤ 0.5, 1.54–1.68 at
-  s = 0.75 and 1.74, 1.95 at s = 1 (the cube: the same runs as `paper_cubes_1600` seeds 1 and 2,
-  bit for bit) — the paper's plateau and rise toward ≈ 2 — with S2 = 0.13–0.18 for s ≤ 0.5 and
-  0.24–0.44 above; the largest face–face cluster holds at most 17 % of the grains and none
-  percolates (2 of 7 did at N = 400), so the paper's percolation above s = 0.5 is not seen at
-  this N in these seeds.  At N = 100 the s = 0.75
+  31 of 40 points finished by session 6, seeds 1–7): ⟨Z_ff⟩ = 0.54–0.64 for s ≤ 0.5 (means 0.58,
+  0.58, 0.57), 1.46–1.84 at s = 0.75 (mean 1.60) and 1.74–1.95 at s = 1 (mean 1.85; the cube:
+  the same runs as `paper_cubes_1600`, bit for bit) — the paper's plateau and rise toward ≈ 2 —
+  with S2 = 0.12–0.18 for s ≤ 0.5 and 0.21–0.44 above; the largest face–face cluster holds at
+  most 1 % of the grains for s ≤ 0.5 and up to 35 % above, and one packing of the 12 with s > 0.5
+  percolates (seed 4, s = 0.75; 2 of 7 did at N = 400), so the paper's percolation above s = 0.5
+  is seen at this N in one seed in twelve.  At N = 100 the s = 0.75
   packings all crystallized (a small-cell artefact, as the paper reports for 100 cubes) and are
   left out; one of the three s = 0.75 ladders at N = 200 did too.
 * **Translational order T: two readings, the argument from the paper's text.**  Eq. (5)
