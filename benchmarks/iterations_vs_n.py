@@ -35,10 +35,13 @@ import numpy as np  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def spec_for(n: int, seed: int, max_iterations, optimizer: dict | None = None) -> dict:
+def spec_for(n: int, seed: int, max_iterations, optimizer: dict | None = None,
+             cell: dict | None = None) -> dict:
     spec = json.loads((ROOT / "examples" / "spheres_1600.json").read_text())
     if optimizer is not None:
         spec["optimizer"] = optimizer
+    if cell is not None:
+        spec["cell"] = cell
     spec["seed"] = seed
     spec["grains"][0]["count"] = n // 2
     spec["grains"][1]["count"] = n - n // 2
@@ -47,18 +50,20 @@ def spec_for(n: int, seed: int, max_iterations, optimizer: dict | None = None) -
     return spec
 
 
-def run_one(n: int, seed: int, max_iterations=None, optimizer: dict | None = None) -> dict:
+def run_one(n: int, seed: int, max_iterations=None, optimizer: dict | None = None,
+            cell: dict | None = None) -> dict:
     from granular._numba import threads
     from granular.simulation import Simulation
 
-    sim = Simulation(spec_for(n, seed, max_iterations, optimizer))
+    sim = Simulation(spec_for(n, seed, max_iterations, optimizer, cell))
     load0 = os.getloadavg()[0]
     t0, c0 = time.perf_counter(), time.process_time()
     with threads(1):
         result = sim.run()
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     s = result.summary
-    return {"n": n, "seed": seed, "optimizer": sim.spec.optimizer["kind"], "iterations": s["iterations"], "evaluations": s["evaluations"],
+    return {"n": n, "seed": seed, "optimizer": sim.spec.optimizer["kind"], "cell": sim.spec.cell["kind"],
+            "iterations": s["iterations"], "evaluations": s["evaluations"],
             "converged": bool(s["converged"]), "limit": sim.spec.convergence.iteration_limit(n),
             "cpu_s": round(cpu, 2), "wall_s": round(wall, 2), "density": s.get("density"),
             "load": [round(load0, 2), round(os.getloadavg()[0], 2)]}
@@ -100,6 +105,8 @@ def main(argv=None):
     ap.add_argument("--max-iterations", type=int, default=None)
     ap.add_argument("--optimizer", default=None, metavar="JSON",
                     help='the spec\'s optimizer entry, e.g. \'{"kind": "fire"}\' (default: the example\'s L-BFGS)')
+    ap.add_argument("--cell", default=None, metavar="JSON",
+                    help='the spec\'s cell entry, e.g. \'{"kind": "fixed-shape"}\' (default: variable)')
     ap.add_argument("--fit", nargs="*", default=None, metavar="JSONL",
                     help="fit the exponent from these files (none: standard input) instead of running")
     ap.add_argument("--from", dest="lo", type=int, default=400)
@@ -114,7 +121,8 @@ def main(argv=None):
     for n in args.sizes:
         for seed in args.seeds:
             print(json.dumps(run_one(n, seed, args.max_iterations,
-                                     None if args.optimizer is None else json.loads(args.optimizer))), flush=True)
+                                     None if args.optimizer is None else json.loads(args.optimizer),
+                                     None if args.cell is None else json.loads(args.cell))), flush=True)
 
 
 if __name__ == "__main__":
