@@ -505,14 +505,20 @@ NOTES = """## Notes
   (a fourth seed crystallized), 1.5–1.7 at s = 1 and 6.0 for one strongly ordered packing
   (S2 = 0.88) — the paper's rise toward ≈ 2.  Face–face clusters span the cell in every s > 0.5
   packing and in none below, and percolate (wrap) in two of the seven non-crystalline ones —
-  the paper's cluster percolation for s > 0.5 (pictures below).  At the paper's N = 1600 (the
-  31 of 40 points finished by session 6, seeds 1–7): ⟨Z_ff⟩ = 0.54–0.64 for s ≤ 0.5 (means 0.58,
-  0.58, 0.57), 1.46–1.84 at s = 0.75 (mean 1.60) and 1.74–1.95 at s = 1 (mean 1.85; the cube:
-  the same runs as `paper_cubes_1600`, bit for bit) — the paper's plateau and rise toward ≈ 2 —
-  with S2 = 0.12–0.18 for s ≤ 0.5 and 0.21–0.44 above; the largest face–face cluster holds at
-  most 1 % of the grains for s ≤ 0.5 and up to 35 % above, and one packing of the 12 with s > 0.5
-  percolates (seed 4, s = 0.75; 2 of 7 did at N = 400), so the paper's percolation above s = 0.5
-  is seen at this N in one seed in twelve.  At N = 100 the s = 0.75
+  the paper's cluster percolation for s > 0.5 (pictures below).  At the paper's N = 1600 (all 40
+  points, seeds 1–8, every run converged): ⟨Z_ff⟩ = 0.54–0.64 for s ≤ 0.5 (means 0.58, 0.58,
+  0.57), 1.46–1.84 at s = 0.75 (mean 1.62 ± 0.13 s.d.) and 1.74–1.95 at s = 1 (mean 1.86 ± 0.08;
+  the cube: the same runs as `paper_cubes_1600` seeds 1–8, bit for bit) — the paper's plateau
+  and rise toward ≈ 2 — with S2 = 0.12–0.18 for s ≤ 0.5 and 0.21–0.44 above; the largest
+  face–face cluster holds at most 1 % of the grains for s ≤ 0.5 and up to 35 % above, and one
+  packing of the 16 with s > 0.5 percolates (seed 4, s = 0.75; 2 of 7 did at N = 400), so the
+  paper's percolation above s = 0.5 is seen at this N in one seed in sixteen.  In four of the eight
+  s = 0.25 packings (seeds 3, 6, 7, 8) the iterative rattler removal with the fixed 7-contact
+  threshold removes every grain — a k-core collapse, with 9.06–9.12 contacts per grain over all
+  grains, the fewest of the family — so their non-rattler Z in `summary.csv` is 0; the other
+  four keep 97.8–98.8 % of their grains, and no packing of another s loses more than 12 grains.
+  The tables' Z counts all grains.  At this s the 7-contact core is marginal: whether it
+  survives is decided seed by seed, as a k-core is either macroscopic or empty.  At N = 100 the s = 0.75
   packings all crystallized (a small-cell artefact, as the paper reports for 100 cubes) and are
   left out; one of the three s = 0.75 ladders at N = 200 did too.
 * **Translational order T: two readings, the argument from the paper's text.**  Eq. (5)
