@@ -518,7 +518,7 @@ NOTES = """## Notes
   grains, the fewest of the family — so their non-rattler Z in `summary.csv` is 0; the other
   four keep 97.8–98.8 % of their grains, and no packing of another s loses more than 12 grains.
   The tables' Z counts all grains.  At this s the 7-contact core is marginal: whether it
-  survives is decided seed by seed, as a k-core is either macroscopic or empty.  At N = 100 the s = 0.75
+  survives is decided seed by seed, as a k-core (k ≥ 3) tends to be either macroscopic or empty.  At N = 100 the s = 0.75
   packings all crystallized (a small-cell artefact, as the paper reports for 100 cubes) and are
   left out; one of the three s = 0.75 ladders at N = 200 did too.
 * **Translational order T: two readings, the argument from the paper's text.**  Eq. (5)
