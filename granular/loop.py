@@ -386,8 +386,8 @@ class Run:
         (the observers have seen it); returns ``(OptimizeResult, stop reason or None)``."""
         rec = self.record
         reason = None
-        opt = self.sim.optimizer.iterate(problem, x0, max_iterations=self.spec.convergence.iteration_limit(self.spec.n_grains),
-                                         resume=opt_state)
+        limit = self.spec.convergence.iteration_limit(self.spec.n_grains)
+        opt = self.sim.optimizer.iterate(problem, x0, max_iterations=limit, resume=opt_state)
         try:
             for info in opt:
                 check_interrupt()   # a Ctrl-C the interpreter dropped (granular._interrupt)

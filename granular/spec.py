@@ -24,7 +24,7 @@ from pydantic import (BaseModel, ConfigDict, Field, PrivateAttr, ValidationError
                       model_validator)
 
 from . import registry
-from ._strict import refuse_coercion
+from ._strict import _show, refuse_coercion
 from ._plugin import SCHEMA_ROLE_KEY, PluginField, nested_entries, plugin_fields, validate_entry
 
 __all__ = ["RunSpec", "SpecError", "PluginField", "read_json", "format_errors", "run_spec_schema",
@@ -185,13 +185,7 @@ class ConvergenceSpec(Strict):
         if (isinstance(value, int) and not isinstance(value, bool) and value > 0) or (
                 isinstance(value, float) and value.is_integer() and value > 0):
             return int(value)
-        import json as _json
-
-        try:
-            shown = _json.dumps(value)
-        except (TypeError, ValueError):
-            shown = repr(value)
-        raise ValueError(f'expected a positive integer or "auto", got {shown[:40]}')
+        raise ValueError(f'expected a positive integer or "auto", got {_show(value)}')
 
     def iteration_limit(self, n_grains: int) -> int:
         """``max_iterations`` for a scene of ``n_grains`` grains (``"auto"`` resolved)."""
