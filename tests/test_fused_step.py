@@ -157,7 +157,8 @@ def test_a_handed_back_step_changes_nothing():
             assert now["last"] is s["last"]
             for key, value in s.items():
                 if isinstance(value, np.ndarray):
-                    assert np.array_equal(now[key], value), key
+                    # bit for bit: the memory's unused slots are uninitialized and may hold NaNs
+                    assert now[key].tobytes() == value.tobytes(), key
                 elif key != "last":
                     assert now[key] == value, key
             handed_back += point.iteration > 0 and st.mem.count > 0
