@@ -774,29 +774,58 @@ def centroid_axis_separates(rv, voff, i, si, j, sj, dx, dy, dz, d2):
     return ha + hb < d2 * inv
 
 
-@jit(parallel=True)
-def rotate_species_parallel(voff, verts, foff, normals, species, orientations, rv, rn):
-    """:func:`rotate_species` with the grains shared among numba's threads (same numbers)."""
-    n = species.shape[0]
-    for g in prange(n):
-        s = species[g]
-        R = quat_to_matrix(orientations[g])
-        v0 = voff[s]
-        for v in range(voff[s + 1] - v0):
-            x = verts[v0 + v, 0]
-            y = verts[v0 + v, 1]
-            z = verts[v0 + v, 2]
-            rv[g, v, 0] = R[0, 0] * x + R[0, 1] * y + R[0, 2] * z
-            rv[g, v, 1] = R[1, 0] * x + R[1, 1] * y + R[1, 2] * z
-            rv[g, v, 2] = R[2, 0] * x + R[2, 1] * y + R[2, 2] * z
-        f0 = foff[s]
-        for f in range(foff[s + 1] - f0):
-            x = normals[f0 + f, 0]
-            y = normals[f0 + f, 1]
-            z = normals[f0 + f, 2]
-            rn[g, f, 0] = R[0, 0] * x + R[0, 1] * y + R[0, 2] * z
-            rn[g, f, 1] = R[1, 0] * x + R[1, 1] * y + R[1, 2] * z
-            rn[g, f, 2] = R[2, 0] * x + R[2, 1] * y + R[2, 2] * z
+@jit(inline=True)
+def _bounding_sphere_pass(k0, k1, sp_radius, species, positions, cell, pair_i, pair_j, pair_shift,
+                          cand, dvec):
+    """The pairs ``k0 … k1 − 1`` whose bounding spheres overlap, in pair order: their indices
+    into ``cand`` and their branch vector and its square into ``dvec`` (rows ``[dx, dy, dz,
+    |d|²]``); returns their number.  The same numbers and the same decisions (``not d² ≥
+    (R_i + R_j)²``, so a NaN goes on to the later tests) as a loop that tests each pair
+    before its narrow phase, but without a branch: about half of the candidates fail it,
+    unpredictably, and a mispredicted branch per pair cost more than the test itself."""
+    nc = 0
+    for k in range(k0, k1):
+        i = pair_i[k]
+        j = pair_j[k]
+        n0 = pair_shift[k, 0]
+        n1 = pair_shift[k, 1]
+        n2 = pair_shift[k, 2]
+        dx = positions[j, 0] - positions[i, 0] + (cell[0, 0] * n0 + cell[0, 1] * n1 + cell[0, 2] * n2)
+        dy = positions[j, 1] - positions[i, 1] + (cell[1, 0] * n0 + cell[1, 1] * n1 + cell[1, 2] * n2)
+        dz = positions[j, 2] - positions[i, 2] + (cell[2, 0] * n0 + cell[2, 1] * n1 + cell[2, 2] * n2)
+        rr = sp_radius[species[i]] + sp_radius[species[j]]
+        d2 = dx * dx + dy * dy + dz * dz
+        cand[nc] = k
+        dvec[nc, 0] = dx
+        dvec[nc, 1] = dy
+        dvec[nc, 2] = dz
+        dvec[nc, 3] = d2
+        nc += not (d2 >= rr * rr)
+    return nc
+
+
+@jit(inline=True)
+def _centroid_line_pass(nc, rv, voff, species, pair_i, pair_j, cand, dvec):
+    """Drop from ``cand``/``dvec`` (the first ``nc`` rows, in place, order kept) the pairs
+    that the centroid line separates (:func:`centroid_axis_separates`); returns how many
+    are left.  Branch-free for the reason of :func:`_bounding_sphere_pass`."""
+    kept = 0
+    for ic in range(nc):
+        k = cand[ic]
+        i = pair_i[k]
+        j = pair_j[k]
+        dx = dvec[ic, 0]
+        dy = dvec[ic, 1]
+        dz = dvec[ic, 2]
+        d2 = dvec[ic, 3]
+        sep = centroid_axis_separates(rv, voff, i, species[i], j, species[j], dx, dy, dz, d2)
+        cand[kept] = k
+        dvec[kept, 0] = dx
+        dvec[kept, 1] = dy
+        dvec[kept, 2] = dz
+        dvec[kept, 3] = d2
+        kept += not sep
+    return kept
 
 
 @jit(inline=True)
@@ -812,24 +841,23 @@ def _clip_range(k0, k1, cap, fmax, voff, foff, offsets, goff, gvmap, gnbr, gflab
     key = np.empty(fmax)
     order = np.empty(fmax, dtype=np.int64)
     out = np.empty(RESULT_SIZE)
+    cand = np.empty(k1 - k0, dtype=np.int64)
+    dvec = np.empty((k1 - k0, 4))
     for k in range(k0, k1):
         status[k] = 0
+    nc = _bounding_sphere_pass(k0, k1, sp_radius, species, positions, cell, pair_i, pair_j, pair_shift,
+                               cand, dvec)
+    nc = _centroid_line_pass(nc, rv, voff, species, pair_i, pair_j, cand, dvec)
+    for ic in range(nc):
+        k = cand[ic]
         i = pair_i[k]
         j = pair_j[k]
         si = species[i]
         sj = species[j]
-        n0 = pair_shift[k, 0]
-        n1 = pair_shift[k, 1]
-        n2 = pair_shift[k, 2]
-        dx = positions[j, 0] - positions[i, 0] + (cell[0, 0] * n0 + cell[0, 1] * n1 + cell[0, 2] * n2)
-        dy = positions[j, 1] - positions[i, 1] + (cell[1, 0] * n0 + cell[1, 1] * n1 + cell[1, 2] * n2)
-        dz = positions[j, 2] - positions[i, 2] + (cell[2, 0] * n0 + cell[2, 1] * n1 + cell[2, 2] * n2)
-        rr = sp_radius[si] + sp_radius[sj]
-        d2 = dx * dx + dy * dy + dz * dz
-        if d2 >= rr * rr:
-            continue
-        if centroid_axis_separates(rv, voff, i, si, j, sj, dx, dy, dz, d2):
-            continue
+        dx = dvec[ic, 0]
+        dy = dvec[ic, 1]
+        dz = dvec[ic, 2]
+        d2 = dvec[ic, 3]
         nord = separating_test(rv, rn, offsets,
                                i, voff[si + 1] - voff[si], foff[si], foff[si + 1] - foff[si],
                                sp_radius[si], rin[si],
@@ -980,62 +1008,63 @@ def overlap_pair_loop(voff, verts, foff, normals, offsets, goff, gvmap, gnbr, gf
     fsum = 0.0
     bulk = 0.0
     nover = 0
-    for k in range(m):
-        i = pair_i[k]
-        j = pair_j[k]
-        si = species[i]
-        sj = species[j]
-        n0 = pair_shift[k, 0]
-        n1 = pair_shift[k, 1]
-        n2 = pair_shift[k, 2]
-        dx = positions[j, 0] - positions[i, 0] + (cell[0, 0] * n0 + cell[0, 1] * n1 + cell[0, 2] * n2)
-        dy = positions[j, 1] - positions[i, 1] + (cell[1, 0] * n0 + cell[1, 1] * n1 + cell[1, 2] * n2)
-        dz = positions[j, 2] - positions[i, 2] + (cell[2, 0] * n0 + cell[2, 1] * n1 + cell[2, 2] * n2)
-        rr = sp_radius[si] + sp_radius[sj]
-        d2 = dx * dx + dy * dy + dz * dz
-        if d2 >= rr * rr:
-            continue
-        if centroid_axis_separates(rv, voff, i, si, j, sj, dx, dy, dz, d2):
-            continue
-        nord = separating_test(rv, rn, offsets,
-                               i, voff[si + 1] - voff[si], foff[si], foff[si + 1] - foff[si],
-                               sp_radius[si], rin[si],
-                               j, voff[sj + 1] - voff[sj], foff[sj], foff[sj + 1] - foff[sj],
-                               sp_radius[sj], rin[sj],
-                               dx, dy, dz, pdb, key, order)
-        if nord < 0:
-            continue
-        st = clip_reduce(rv, i, voff[si + 1] - voff[si], gvmap, gnbr, gflab, goff[si], goff[si + 1] - goff[si], rn, j, pdb, order, nord,
-                         dx, dy, dz, pos, nbr, flab, sd, idx, res)
-        if st != 0:
-            nover += 1
-            continue
-        vol = res[0]
-        if not vol > 0.0:
-            continue
-        vp = 0.5 * (sp_volume[si] + sp_volume[sj])
-        energy += 0.25 * modulus * vol * vol / vp
-        c = 0.5 * modulus * vol / vp
-        # force on B (= j) is −c ∂V/∂t_B; on A (= i) the opposite
-        fx = -c * res[1]
-        fy = -c * res[2]
-        fz = -c * res[3]
-        add_pair(forces, virial, i, j, fx, fy, fz, dx, dy, dz)
-        # torques −c ∂V/∂ω about each centroid (x − c·r and x + (−c)·r are the same IEEE number)
-        add_pair_torques(torques, i, j, -c * res[7], -c * res[8], -c * res[9],
-                         -c * res[10], -c * res[11], -c * res[12])
-        if per_pair:
-            pair_volume[k] = vol
-            pair_force[k, 0] = fx
-            pair_force[k, 1] = fy
-            pair_force[k, 2] = fz
-        ncont += 1
-        fsum += np.sqrt(fx * fx + fy * fy + fz * fz)
-        # Gauss-Newton normal stiffness ½ Y |∂V/∂t|² / V_p (for the preconditioner only)
-        kc = 0.5 * modulus * (res[1] * res[1] + res[2] * res[2] + res[3] * res[3]) / vp
-        stiffness[i] += kc
-        stiffness[j] += kc
-        bulk += kc * (dx * dx + dy * dy + dz * dz)
+    cand = np.empty(PAIR_CHUNK, dtype=np.int64)
+    dvec = np.empty((PAIR_CHUNK, 4))
+    # blocks of PAIR_CHUNK pairs: the bounding spheres of a block first, then the rest of
+    # the narrow phase of the pairs that pass, in pair order
+    for k0 in range(0, m, PAIR_CHUNK):
+        nc = _bounding_sphere_pass(k0, min(m, k0 + PAIR_CHUNK), sp_radius, species, positions, cell,
+                                   pair_i, pair_j, pair_shift, cand, dvec)
+        nc = _centroid_line_pass(nc, rv, voff, species, pair_i, pair_j, cand, dvec)
+        for ic in range(nc):
+            k = cand[ic]
+            i = pair_i[k]
+            j = pair_j[k]
+            si = species[i]
+            sj = species[j]
+            dx = dvec[ic, 0]
+            dy = dvec[ic, 1]
+            dz = dvec[ic, 2]
+            d2 = dvec[ic, 3]
+            nord = separating_test(rv, rn, offsets,
+                                   i, voff[si + 1] - voff[si], foff[si], foff[si + 1] - foff[si],
+                                   sp_radius[si], rin[si],
+                                   j, voff[sj + 1] - voff[sj], foff[sj], foff[sj + 1] - foff[sj],
+                                   sp_radius[sj], rin[sj],
+                                   dx, dy, dz, pdb, key, order)
+            if nord < 0:
+                continue
+            st = clip_reduce(rv, i, voff[si + 1] - voff[si], gvmap, gnbr, gflab, goff[si], goff[si + 1] - goff[si], rn, j, pdb, order, nord,
+                             dx, dy, dz, pos, nbr, flab, sd, idx, res)
+            if st != 0:
+                nover += 1
+                continue
+            vol = res[0]
+            if not vol > 0.0:
+                continue
+            vp = 0.5 * (sp_volume[si] + sp_volume[sj])
+            energy += 0.25 * modulus * vol * vol / vp
+            c = 0.5 * modulus * vol / vp
+            # force on B (= j) is −c ∂V/∂t_B; on A (= i) the opposite
+            fx = -c * res[1]
+            fy = -c * res[2]
+            fz = -c * res[3]
+            add_pair(forces, virial, i, j, fx, fy, fz, dx, dy, dz)
+            # torques −c ∂V/∂ω about each centroid (x − c·r and x + (−c)·r are the same IEEE number)
+            add_pair_torques(torques, i, j, -c * res[7], -c * res[8], -c * res[9],
+                             -c * res[10], -c * res[11], -c * res[12])
+            if per_pair:
+                pair_volume[k] = vol
+                pair_force[k, 0] = fx
+                pair_force[k, 1] = fy
+                pair_force[k, 2] = fz
+            ncont += 1
+            fsum += np.sqrt(fx * fx + fy * fy + fz * fz)
+            # Gauss-Newton normal stiffness ½ Y |∂V/∂t|² / V_p (for the preconditioner only)
+            kc = 0.5 * modulus * (res[1] * res[1] + res[2] * res[2] + res[3] * res[3]) / vp
+            stiffness[i] += kc
+            stiffness[j] += kc
+            bulk += kc * (dx * dx + dy * dy + dz * dz)
     return energy, forces, torques, virial, ncont, fsum, pair_volume, pair_force, nover, stiffness, bulk
 
 
@@ -1043,7 +1072,7 @@ def overlap_pair_loop(voff, verts, foff, normals, offsets, goff, gvmap, gnbr, gf
 def overlap_pair_loop_parallel(voff, verts, foff, normals, offsets, goff, gvmap, gnbr, gflab,
                                sp_volume, sp_radius, species, positions, orientations, cell,
                                pair_i, pair_j, pair_shift, modulus, res, status, per_pair=True):
-    """:func:`overlap_pair_loop` with the rotations and the narrow phase shared among numba's threads.
+    """:func:`overlap_pair_loop` with the narrow phase shared among numba's threads.
 
     The per-pair results are computed in parallel (:func:`pair_clip_results`) and
     then accumulated serially in pair order, so the returned numbers are those of
@@ -1058,7 +1087,9 @@ def overlap_pair_loop_parallel(voff, verts, foff, normals, offsets, goff, gvmap,
     m = pair_i.shape[0]
     rv = np.empty((n, _species_max(voff), 3))
     rn = np.empty((n, _species_max(foff), 3))
-    rotate_species_parallel(voff, verts, foff, normals, species, orientations, rv, rn)
+    # the rotations stay on the calling thread: a prange over grains, one work item per grain,
+    # cost 4-5x the serial loop on two threads (0.39 against 0.08 ms for 1600 tetrahedra)
+    rotate_species(voff, verts, foff, normals, species, orientations, rv, rn)
     pair_clip_results(voff, foff, offsets, goff, gvmap, gnbr, gflab, sp_radius, species, positions,
                       cell, pair_i, pair_j, pair_shift, rv, rn, species_inradius(foff, offsets), res, status)
     return _accumulate(sp_volume, species, positions, cell, pair_i, pair_j, pair_shift, modulus,
