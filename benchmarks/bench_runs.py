@@ -55,7 +55,27 @@ def main():
     ap.add_argument("--seeds", nargs="+", type=int, default=[1, 2, 3])
     ap.add_argument("--threads", nargs="+", type=int, default=[1])
     ap.add_argument("--iterations", type=int, default=None, help="cap on optimizer iterations")
+    ap.add_argument("--loop-time", action="store_true",
+                    help="also time the polyhedron pair loop's calls from Python (loop_s: their wall "
+                         "seconds; rest_ms_per_iteration: the rest of the run per iteration)")
     args = ap.parse_args()
+    loop = [0.0]
+    if args.loop_time:
+        from granular.kernels import clip
+
+        def timed(f):
+            def call(*a):
+                t0 = time.perf_counter()
+                try:
+                    return f(*a)
+                finally:
+                    loop[0] += time.perf_counter() - t0
+            return call
+
+        # the potential imports these names from the module at each call
+        clip.overlap_pair_loop = timed(clip.overlap_pair_loop)
+        if hasattr(clip, "overlap_pair_loop_parallel"):
+            clip.overlap_pair_loop_parallel = timed(clip.overlap_pair_loop_parallel)
     with open(args.spec) as fh:
         data = json.load(fh)
     for seed in args.seeds:
@@ -75,14 +95,20 @@ def main():
             spec = RunSpec.from_data(d) if hasattr(RunSpec, "from_data") else d
             l0 = os.getloadavg()[0]
             with (threads(t) if threads is not None else contextlib.nullcontext()):
+                loop[0] = 0.0
                 w0, c0 = time.perf_counter(), time.process_time()
                 r = granular.run(spec)
                 wall, cpu = time.perf_counter() - w0, time.process_time() - c0
+            extra = {}
+            if args.loop_time:
+                extra = dict(loop_s=round(loop[0], 3),
+                             rest_ms_per_iteration=round((wall - loop[0]) / r.summary["iterations"] * 1e3, 4))
             print(json.dumps(dict(tree=os.path.dirname(os.path.dirname(granular.__file__)), spec=args.spec,
                                   seed=seed, threads=t, iterations=r.summary["iterations"],
                                   evaluations=r.summary["evaluations"], converged=r.summary["converged"],
                                   wall_s=round(wall, 3), cpu_s=round(cpu, 3),
-                                  load=[l0, os.getloadavg()[0]], hash=state_hash(r.state))), flush=True)
+                                  load=[l0, os.getloadavg()[0]], hash=state_hash(r.state), **extra)),
+                  flush=True)
 
 
 if __name__ == "__main__":
