@@ -81,6 +81,38 @@ def test_pair_loop_matches_the_single_pair_kernel():
     assert forces.tobytes() == f_ref.tobytes()
 
 
+@pytest.mark.parametrize("m", [1, clip.PAIR_CHUNK - 1, clip.PAIR_CHUNK, clip.PAIR_CHUNK + 1,
+                               3 * clip.PAIR_CHUNK + 5])
+def test_culling_blocks_keep_every_pair_decision(m):
+    """The bounding-sphere and centroid-line passes run over blocks of PAIR_CHUNK pairs: at
+    every list length around a block's edge each pair's volume is the single-pair clip's, and
+    the serial and the parallel loop agree to the byte (the list mixes pairs that each test
+    rejects with overlapping ones)."""
+    args, sp = _scene()
+    (voff, verts, foff, normals, offsets, goff, gvmap, gnbr, gflab, vol, rad, species, pos, ori, cell,
+     pi, pj, shift, modulus) = args
+    rng = np.random.default_rng(m)
+    pick = np.sort(rng.choice(len(pi), m, replace=False))
+    args = (*args[:15], pi[pick], pj[pick], shift[pick], modulus)
+    out = clip.overlap_pair_loop(*args)
+    pv = out[6]
+    ref = np.zeros(clip.RESULT_SIZE)
+    far = near = 0
+    for k, (a, b) in enumerate(zip(pi[pick], pj[pick])):
+        d = pos[b] - pos[a]
+        far += d @ d >= (rad[species[a]] + rad[species[b]]) ** 2
+        clip.pair_overlap(voff, verts, foff, normals, offsets, goff, gvmap, gnbr, gflab,
+                          species[a], ori[a], species[b], ori[b], d, ref)
+        near += ref[0] > 0
+        assert ref[0] == pv[k] or (not ref[0] > 0 and pv[k] == 0.0)
+    if m > 100:
+        assert far > 0 and near > 0 and far + near < m    # every kind of pair is in the list
+    res = np.full((m, clip.PAIR_RESULT_SIZE), np.nan)
+    status = np.ones(m, dtype=np.int8)
+    with threads(2):
+        assert _bytes(clip.overlap_pair_loop_parallel(*args, res, status)) == _bytes(out)
+
+
 @two_threads
 def test_run_identical_for_one_and_two_threads(monkeypatch):
     """A whole jamming run of polyhedra: the final state is the same bytes on 1 and 2 threads."""
