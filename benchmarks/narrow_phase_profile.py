@@ -43,7 +43,7 @@ def _staged():
                pair_i, pair_j, pair_shift, rv, rn, rin, counts):
         fmax = C._species_max(foff)
         gmax = C._species_max(goff)
-        cap = 4 * (gmax + 4 * fmax) + 64
+        cap = C.clip_buffer_rows(gmax, fmax)
         pos = np.empty((cap, 3))
         nbr = np.empty((cap, 3), dtype=np.int64)
         flab = np.empty((cap, 3), dtype=np.int64)

@@ -211,7 +211,7 @@ def _overlap_pairs(voff, verts, foff, normals, offsets, goff, gvmap, gnbr, gflab
     pd = np.empty(fmax)
     key = np.empty(fmax)
     order = np.empty(fmax, dtype=np.int64)
-    cap = 4 * (gmax + 4 * fmax) + 64
+    cap = _clip.clip_buffer_rows(gmax, fmax)
     pos = np.empty((cap, 3))
     nbr = np.empty((cap, 3), dtype=np.int64)
     flab = np.empty((cap, 3), dtype=np.int64)

@@ -670,6 +670,15 @@ def _species_max(off):
     return m
 
 
+@jit(inline=True)
+def clip_buffer_rows(gmax, fmax):
+    """Rows of the clip's work buffers (:func:`clip_reduce`'s ``pos``, ``nbr``, ``flab``, ``sd``,
+    ``idx``) for vertex graphs of at most ``gmax`` vertices clipped by at most ``fmax`` planes.
+    Every kernel that clips sizes its buffers here; a clip that would need more reports an
+    overflow (never seen) instead of writing past them."""
+    return 4 * (gmax + 4 * fmax) + 64
+
+
 @jit
 def pair_overlap(voff, verts, foff, normals, offsets, goff, gvmap, gnbr, gflab,
                  sa, qa, sb, qb, dvec, out):
@@ -723,7 +732,7 @@ def pair_overlap(voff, verts, foff, normals, offsets, goff, gvmap, gnbr, gflab,
                            dvec[0], dvec[1], dvec[2], pd, key, order)
     if nord < 0:
         return 0
-    cap = 4 * (gmax + 4 * fmax) + 64
+    cap = clip_buffer_rows(gmax, fmax)
     pos = np.empty((cap, 3))
     nbr = np.empty((cap, 3), dtype=np.int64)
     flab = np.empty((cap, 3), dtype=np.int64)
@@ -914,7 +923,7 @@ def pair_clip_results(voff, foff, offsets, goff, gvmap, gnbr, gflab, sp_radius, 
     m = pair_i.shape[0]
     fmax = _species_max(foff)
     gmax = _species_max(goff)
-    cap = 4 * (gmax + 4 * fmax) + 64
+    cap = clip_buffer_rows(gmax, fmax)
     nchunk = (m + PAIR_CHUNK - 1) // PAIR_CHUNK
     for c in prange(nchunk):
         _clip_range(c * PAIR_CHUNK, min(m, (c + 1) * PAIR_CHUNK), cap, fmax, voff, foff, offsets, goff,
@@ -985,7 +994,7 @@ def overlap_pair_loop(voff, verts, foff, normals, offsets, goff, gvmap, gnbr, gf
     rn = np.empty((n, fmax, 3))
     rotate_species(voff, verts, foff, normals, species, orientations, rv, rn)
     rin = species_inradius(foff, offsets)
-    cap = 4 * (gmax + 4 * fmax) + 64
+    cap = clip_buffer_rows(gmax, fmax)
     pos = np.empty((cap, 3))
     nbr = np.empty((cap, 3), dtype=np.int64)
     flab = np.empty((cap, 3), dtype=np.int64)
