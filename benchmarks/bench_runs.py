@@ -57,19 +57,21 @@ def main():
     ap.add_argument("--iterations", type=int, default=None, help="cap on optimizer iterations")
     ap.add_argument("--loop-time", action="store_true",
                     help="also time the polyhedron pair loop's calls from Python (loop_s: their wall "
-                         "seconds; rest_ms_per_iteration: the rest of the run per iteration)")
+                         "seconds; loop_calls; rest_ms_per_iteration: the rest of the run per iteration, "
+                         "setting up the run included)")
     args = ap.parse_args()
-    loop = [0.0]
+    loop = [0.0, 0]
     if args.loop_time:
         from granular.kernels import clip
 
         def timed(f):
-            def call(*a):
+            def call(*a, **k):
                 t0 = time.perf_counter()
                 try:
-                    return f(*a)
+                    return f(*a, **k)
                 finally:
                     loop[0] += time.perf_counter() - t0
+                    loop[1] += 1
             return call
 
         # the potential imports these names from the module at each call
@@ -95,14 +97,17 @@ def main():
             spec = RunSpec.from_data(d) if hasattr(RunSpec, "from_data") else d
             l0 = os.getloadavg()[0]
             with (threads(t) if threads is not None else contextlib.nullcontext()):
-                loop[0] = 0.0
+                loop[:] = [0.0, 0]
                 w0, c0 = time.perf_counter(), time.process_time()
                 r = granular.run(spec)
                 wall, cpu = time.perf_counter() - w0, time.process_time() - c0
             extra = {}
             if args.loop_time:
-                extra = dict(loop_s=round(loop[0], 3),
-                             rest_ms_per_iteration=round((wall - loop[0]) / r.summary["iterations"] * 1e3, 4))
+                # no calls: this tree's potential does not call the loop through the module
+                its = r.summary["iterations"]
+                extra = dict(loop_s=round(loop[0], 3) if loop[1] else None, loop_calls=loop[1],
+                             rest_ms_per_iteration=(round((wall - loop[0]) / its * 1e3, 4)
+                                                    if loop[1] and its else None))
             print(json.dumps(dict(tree=os.path.dirname(os.path.dirname(granular.__file__)), spec=args.spec,
                                   seed=seed, threads=t, iterations=r.summary["iterations"],
                                   evaluations=r.summary["evaluations"], converged=r.summary["converged"],

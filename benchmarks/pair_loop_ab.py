@@ -8,7 +8,9 @@ call, the ratio base / this tree, and whether the two trees return the same byte
 output array: energy, forces, torques, virial, per-pair volumes and forces, stiffness).
 
 The other tree's ``granular`` package is copied under a new name into a temporary folder and
-imported from there (its imports are relative), so one interpreter holds both.
+imported from there (its imports are relative), so one interpreter holds both.  Both loops are
+given this tree's packed shape tables, so the other tree must share their layout
+(:func:`granular.kernels.clip.pack_species`; unchanged since the clipper was written).
 
 Usage::
 
@@ -68,7 +70,7 @@ def _args_of(shape: str, n: int):
 
 
 def _same(a, b) -> bool:
-    return all(np.asarray(x).tobytes() == np.asarray(y).tobytes() for x, y in zip(a, b))
+    return len(a) == len(b) and all(np.asarray(x).tobytes() == np.asarray(y).tobytes() for x, y in zip(a, b))
 
 
 def main():

@@ -81,36 +81,58 @@ def test_pair_loop_matches_the_single_pair_kernel():
     assert forces.tobytes() == f_ref.tobytes()
 
 
-@pytest.mark.parametrize("m", [1, clip.PAIR_CHUNK - 1, clip.PAIR_CHUNK, clip.PAIR_CHUNK + 1,
+@pytest.mark.parametrize("m", [0, 1, clip.PAIR_CHUNK - 1, clip.PAIR_CHUNK, clip.PAIR_CHUNK + 1,
                                3 * clip.PAIR_CHUNK + 5])
 def test_culling_blocks_keep_every_pair_decision(m):
     """The bounding-sphere and centroid-line passes run over blocks of PAIR_CHUNK pairs: at
-    every list length around a block's edge each pair's volume is the single-pair clip's, and
-    the serial and the parallel loop agree to the byte (the list mixes pairs that each test
-    rejects with overlapping ones)."""
+    every list length around a block's edge each pair's volume and force are those of the
+    pair alone (a one-pair list), overlapping pairs sit on both sides of every block edge, the
+    list mixes pairs that each of the two tests rejects, one grain has a NaN position (its pairs
+    pass both tests, as before the passes, and the face-normal test rejects them), and the
+    serial and the parallel loop agree to the byte."""
     args, sp = _scene()
     (voff, verts, foff, normals, offsets, goff, gvmap, gnbr, gflab, vol, rad, species, pos, ori, cell,
      pi, pj, shift, modulus) = args
-    rng = np.random.default_rng(m)
-    pick = np.sort(rng.choice(len(pi), m, replace=False))
-    args = (*args[:15], pi[pick], pj[pick], shift[pick], modulus)
-    out = clip.overlap_pair_loop(*args)
-    pv = out[6]
     ref = np.zeros(clip.RESULT_SIZE)
-    far = near = 0
-    for k, (a, b) in enumerate(zip(pi[pick], pj[pick])):
-        d = pos[b] - pos[a]
-        far += d @ d >= (rad[species[a]] + rad[species[b]]) ** 2
+    overlapping = []
+    for k in range(len(pi)):
         clip.pair_overlap(voff, verts, foff, normals, offsets, goff, gvmap, gnbr, gflab,
-                          species[a], ori[a], species[b], ori[b], d, ref)
-        near += ref[0] > 0
-        assert ref[0] == pv[k] or (not ref[0] > 0 and pv[k] == 0.0)
+                          species[pi[k]], ori[pi[k]], species[pj[k]], ori[pj[k]], pos[pj[k]] - pos[pi[k]], ref)
+        if ref[0] > 0:
+            overlapping.append(k)
+    rng = np.random.default_rng(m)
+    pick = rng.choice(len(pi), m, replace=False)
+    edges = [e for e in {0, clip.PAIR_CHUNK - 1, clip.PAIR_CHUNK, 2 * clip.PAIR_CHUNK - 1, m - 1} if 0 <= e < m]
+    pick[edges] = rng.choice(overlapping, len(edges), replace=False)
+    pos = pos.copy()
+    if m > 2:
+        pos[pi[pick[m // 2]]] = np.nan                 # a NaN branch vector (and its grain's other pairs)
+    args = (*args[:12], pos, *args[13:])
+    pl = (pi[pick], pj[pick], shift[pick])
+    out = clip.overlap_pair_loop(*args[:15], *pl, modulus)
+    far = separated = 0
+    for q, k in enumerate(pick):
+        one = clip.overlap_pair_loop(*args[:15], pi[k:k + 1], pj[k:k + 1], shift[k:k + 1], modulus)
+        assert one[6].tobytes() == out[6][q:q + 1].tobytes()        # the volume
+        assert one[7].tobytes() == out[7][q:q + 1].tobytes()        # the force
+        d = pos[pj[k]] - pos[pi[k]]
+        a, b = species[pi[k]], species[pj[k]]
+        if d @ d >= (rad[a] + rad[b]) ** 2:
+            far += 1
+        elif np.isfinite(d).all():
+            rv = np.empty((2, clip._species_max(voff), 3))
+            rn = np.empty((2, clip._species_max(foff), 3))
+            clip.rotate_species(voff, verts, foff, normals, np.array([a, b]), ori[[pi[k], pj[k]]], rv, rn)
+            separated += clip.centroid_axis_separates(rv, voff, 0, a, 1, b, *d, d @ d)
+    for e in edges:
+        assert out[6][e] > 0                           # the pairs at the edges were clipped
     if m > 100:
-        assert far > 0 and near > 0 and far + near < m    # every kind of pair is in the list
+        assert far > 0 and separated > 0               # both passes rejected pairs
     res = np.full((m, clip.PAIR_RESULT_SIZE), np.nan)
     status = np.ones(m, dtype=np.int8)
     with threads(2):
-        assert _bytes(clip.overlap_pair_loop_parallel(*args, res, status)) == _bytes(out)
+        two = clip.overlap_pair_loop_parallel(*args[:15], *pl, modulus, res, status)
+    assert _bytes(two) == _bytes(out)
 
 
 @two_threads

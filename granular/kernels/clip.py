@@ -751,7 +751,9 @@ PAIR_RESULT_SIZE = 10
 PARALLEL_MIN_PAIRS = 2048
 
 #: Pairs per work item of :func:`pair_clip_results` (fixed, so that the split of the
-#: work never depends on the thread count; each item allocates its own clip buffers).
+#: work never depends on the thread count; each item allocates its own clip and culling
+#: buffers), and per culling block of the serial :func:`overlap_pair_loop`: the bounding-sphere
+#: and centroid-line tests run over a block before the rest of its narrow phase.
 PAIR_CHUNK = 256
 
 
@@ -763,7 +765,8 @@ def centroid_axis_separates(rv, voff, i, si, j, sj, dx, dy, dz, d2):
     of the pairs whose bounding spheres overlap, at one dot product per vertex.
 
     ``rv`` (N, V, 3) lab-frame vertices, ``voff`` species vertex offsets, ``d = (dx, dy, dz)``
-    the branch vector ``r_j − r_i + h n``, ``d2 = |d|²``.  Returns False for coincident centroids."""
+    the branch vector ``r_j − r_i + h n``, ``d2 = |d|²``.  Returns False for coincident centroids
+    and for a NaN ``d2`` (the pair goes on to the face-normal test, as the callers rely on)."""
     if not d2 > 0.0:
         return False
     inv = 1.0 / np.sqrt(d2)
@@ -786,8 +789,8 @@ def centroid_axis_separates(rv, voff, i, si, j, sj, dx, dy, dz, d2):
 @jit(inline=True)
 def _bounding_sphere_pass(k0, k1, sp_radius, species, positions, cell, pair_i, pair_j, pair_shift,
                           cand, dvec):
-    """The pairs ``k0 … k1 − 1`` whose bounding spheres overlap, in pair order: their indices
-    into ``cand`` and their branch vector and its square into ``dvec`` (rows ``[dx, dy, dz,
+    """The pairs ``k0 … k1 − 1`` whose bounding spheres overlap, in pair order: their pair
+    indices in ``cand`` and their branch vector and its square into ``dvec`` (rows ``[dx, dy, dz,
     |d|²]``); returns their number.  The same numbers and the same decisions (``not d² ≥
     (R_i + R_j)²``, so a NaN goes on to the later tests) as a loop that tests each pair
     before its narrow phase, but without a branch: about half of the candidates fail it,
@@ -866,7 +869,6 @@ def _clip_range(k0, k1, cap, fmax, voff, foff, offsets, goff, gvmap, gnbr, gflab
         dx = dvec[ic, 0]
         dy = dvec[ic, 1]
         dz = dvec[ic, 2]
-        d2 = dvec[ic, 3]
         nord = separating_test(rv, rn, offsets,
                                i, voff[si + 1] - voff[si], foff[si], foff[si + 1] - foff[si],
                                sp_radius[si], rin[si],
@@ -938,8 +940,11 @@ def overlap_pair_loop(voff, verts, foff, normals, offsets, goff, gvmap, gnbr, gf
     """Overlap-volume energy ``U = Σ_k 0.25 Y V_k²/V_p`` and its derivatives over a pair list.
 
     For each pair: separation ``d = r_j − r_i + h n``; bounding-sphere check on
-    the circumradii; face-normal separating-axis test; clip of grain ``i`` by
-    the planes of grain ``j``; volume and gradients from the clipped faces.
+    the circumradii; centroid-line separating axis; face-normal separating-axis
+    test; clip of grain ``i`` by the planes of grain ``j``; volume and gradients
+    from the clipped faces.  The first two tests run over blocks of
+    :data:`PAIR_CHUNK` pairs (branch-free passes) before the rest of the block;
+    the pairs are still decided and accumulated in pair order.
 
     Parameters
     ----------
@@ -1034,7 +1039,6 @@ def overlap_pair_loop(voff, verts, foff, normals, offsets, goff, gvmap, gnbr, gf
             dx = dvec[ic, 0]
             dy = dvec[ic, 1]
             dz = dvec[ic, 2]
-            d2 = dvec[ic, 3]
             nord = separating_test(rv, rn, offsets,
                                    i, voff[si + 1] - voff[si], foff[si], foff[si + 1] - foff[si],
                                    sp_radius[si], rin[si],
