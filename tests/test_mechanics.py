@@ -248,12 +248,22 @@ def _check_stress_steps(state, pot, tol):
     m = elastic_moduli(state, pot)
     for a, b in ((0, 1), (1, 2), (0, 0)):
         dt = 1e-4 * p
-        dtau = np.zeros((3, 3))
-        dtau[a, b] = dtau[b, a] = dt
-        dtau -= np.trace(dtau) / 3 * np.eye(3)
-        # central difference of ±δτ: the second-order response cancels (measured: one-sided
-        # 2.7e-5 / 7.5e-4 relative for these spheres / tetrahedra, central 4e-8 / 1.8e-5)
-        got = 0.5 * (_stress_step(state, pot, p, tau0, dtau) - _stress_step(state, pot, p, tau0, -dtau))
+        unit = np.zeros((3, 3))
+        unit[a, b] = unit[b, a] = 1.0
+        unit -= np.trace(unit) / 3 * np.eye(3)
+
+        def central(step):
+            # central difference of ±δτ: the second-order response cancels
+            return 0.5 * (_stress_step(state, pot, p, tau0, step * unit)
+                          - _stress_step(state, pot, p, tau0, -step * unit)) / step
+
+        # and Richardson's extrapolation over δτ and δτ/10 removes the third-order one, which
+        # depends on the realization of the packing: for the spheres of seed 3 the central
+        # difference alone erred by 4e-8 (relative) on an AVX-512 machine and by 2e-5 on an
+        # AVX2 one, whose packing is another (its error falls 100× per decade of δτ, to the
+        # relaxation's floor of ~1e-6 at 1e-6 p)
+        got = dt * (100.0 * central(0.1 * dt) - central(dt)) / 99.0
+        dtau = dt * unit
         dsig = -np.array([dtau[0, 0], dtau[1, 1], dtau[2, 2], dtau[1, 2], dtau[0, 2], dtau[0, 1]])
         pred = m.compliance @ dsig
         assert np.abs(got - pred).max() < tol * np.abs(pred).max(), (a, b, got, pred)
@@ -267,8 +277,9 @@ def _check_stress_steps(state, pot, tol):
 
 
 def test_moduli_stress_steps_spheres(spheres):
-    """Route (a): stress steps of ±1e-4 p with full relaxation strain the packing by ±S·δσ
-    (central difference: the error is third order in the step and the relaxation's 1e-12)."""
+    """Route (a): stress steps of ±1e-4 p and ±1e-5 p with full relaxation strain the packing by
+    ±S·δσ (central differences extrapolated to a zero step: the error is fifth order in the
+    step and the relaxation's 1e-12)."""
     st, pot, p = spheres
     _check_stress_steps(st, pot, tol=1e-6)
 

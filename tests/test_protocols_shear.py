@@ -17,7 +17,12 @@ def _spheres(n=32, seed=3, p=1e-3, **extra):
 
 
 def test_oscillatory_shear_small_amplitude_is_elastic():
-    spec = RunSpec.from_data(_spheres(protocol={"kind": "oscillatory-shear", "amplitude": 2e-3,
+    """One period of amplitude 5e-4 p.  (At 2e-3 p, the amplitude of this test before, the
+    realization of seed 3 on an AVX2 machine is already non-linear: its non-affine motion per
+    unit stress is 107 near the peak against 168 elsewhere, with no contact opening; at 5e-4
+    the rates agree to 2 %, at 1e-4 to 0.05 %.)"""
+    amplitude = 5e-4
+    spec = RunSpec.from_data(_spheres(protocol={"kind": "oscillatory-shear", "amplitude": amplitude,
                                                 "periods": 1, "steps_per_period": 8}))
     r = granular.run(spec)
     s = r.summary
@@ -26,8 +31,12 @@ def test_oscillatory_shear_small_amplitude_is_elastic():
     eps = np.array(s["shear_strain"])
     dtau = np.array(s["shear_stress"])
     assert np.all(np.isfinite(eps)) and np.all(np.isfinite(s["volumetric_strain"]))
-    # the shear stress came back to zero: so does the strain, far below its amplitude
-    assert abs(eps[-1]) < 1e-6 * np.max(np.abs(eps))
+    # the shear stress came back to zero: so does the strain, to what the stress tolerance
+    # allows: each step ends within tol·p of its stress, so |ε_end| ≤ 2 tol·p / G, against an
+    # amplitude of amplitude·p / G (the factor 2: the last and the jammed state's residuals;
+    # 1e-6 of the amplitude, as before, held for one realization of the packing only)
+    tol = spec.convergence.stress
+    assert abs(eps[-1]) < 2 * tol / amplitude * np.max(np.abs(eps))
     # a stable packing resists: G = -dΔτ/dε > 0 (compression-positive stress)
     assert s["shear_modulus"] > 0
     assert np.sign(eps[1]) == -np.sign(dtau[1])
@@ -43,10 +52,13 @@ def test_oscillatory_shear_small_amplitude_is_elastic():
 
 def test_shear_after_a_fixed_shape_jam_holds_the_jammed_stress():
     """A fixed-shape cell jams with a residual shear stress (τ_max ≠ 0).  Sheared with the cell
-    free, the paper holds the other components at their *jammed* values: the packing then
-    stays put at the first small step, while referring the shear to the spec's (hydrostatic)
-    stress relaxes the residual shear at once, a strain many times larger."""
-    first = {}
+    free, the paper holds the other components at their *jammed* values: each step's internal
+    stress is then the jammed one plus the step's Δτ on the sheared component alone, while
+    referring the shear to the spec's (hydrostatic) stress takes the residual shear away at
+    once (σ_int = p I + Δτ).  The stresses are what the protocol sets, in every realization;
+    the strains that follow depend on the packing (a fixed-shape jam can rearrange at the first
+    step once its cell may change shape: it does so for seeds 1 and 3 on an AVX2 machine)."""
+    p = 1e-3
     for ref in ("jammed", "spec"):
         spec = RunSpec.from_data(_spheres(cell={"kind": "fixed-shape"}, protocol={
             "kind": "oscillatory-shear", "amplitude": 2e-3, "periods": 0.25, "steps_per_period": 8,
@@ -54,10 +66,15 @@ def test_shear_after_a_fixed_shape_jam_holds_the_jammed_stress():
         r = granular.run(spec)
         assert r.summary["outcome"] == "completed", r.summary["outcome"]
         assert r.stages[0]["max_shear_ratio"] > 0.05          # the fixed-shape jam left shear stress
-        first[ref] = abs(r.summary["shear_strain"][0])
-        sigma = np.array(r.stages[0]["stress_int"])
-        assert np.trace(sigma) / 3 == pytest.approx(1e-3, rel=1e-5)
-    assert first["jammed"] < 0.2 * first["spec"], first
+        tol = 2 * spec.convergence.stress * p                 # two stages' residuals
+        sigma0 = np.array(r.stages[0]["stress_int"])
+        assert np.trace(sigma0) / 3 == pytest.approx(p, rel=1e-5)
+        for st, dtau in zip(r.stages[1:], r.summary["shear_stress"]):
+            step = np.zeros((3, 3))
+            step[0, 1] = step[1, 0] = dtau
+            want = sigma0 + step if ref == "jammed" else p * np.eye(3) + step
+            assert np.abs(np.array(st["stress_int"]) - want).max() < tol, (ref, st["stress_int"], want)
+        assert abs(r.summary["shear_stress"][0]) > 100 * tol          # the steps are far above it
 
 
 def test_nonaffine_event_diagnostic_on_known_series():
@@ -115,15 +132,37 @@ def test_steps_within_the_tolerance_are_not_yield():
     assert r.summary["contraction_step"] == -1
 
 
-def test_shear_ramp_detects_a_plastic_rearrangement():
-    """64 spheres sheared in steps of τ/p = 0.01: a plastic event near 0.04 moves the grains
-    by far more than the elastic steps; the strain, an independent signal, jumps there too."""
+#: Seeds tried, in order, for a 64-sphere packing whose shear ramp to τ/p = 0.06 yields by the
+#: criterion (docs/physics.md): whether one does depends on the realization, which depends on
+#: the machine's BLAS (seed 3 yields at step 4 on an AVX-512 machine; seeds 2 and 6 of the first
+#: six yield on an AVX2 one).
+RAMP_SEEDS = (3, 2, 6, 1, 4, 5, 7, 8)
+
+
+def _ramp(seed, back=False, out=None):
     spec = RunSpec.from_data(_spheres(
-        protocol={"kind": "shear-ramp", "max_ratio": 0.06, "steps": 6, "back": False},
+        seed=seed, protocol={"kind": "shear-ramp", "max_ratio": 0.06, "steps": 6, "back": back},
         convergence={"force": 1e-8, "stress": 1e-8, "max_iterations": 20000}))
-    s = granular.run(spec).summary
+    return granular.run(spec, out=out).summary
+
+
+@pytest.fixture(scope="module")
+def yielding_seed():
+    """The first of :data:`RAMP_SEEDS` whose ramp yields after its first step (one must: 64
+    spheres at p = 1e-3 yield below τ/p = 0.06 in about a third of the realizations)."""
+    for seed in RAMP_SEEDS:
+        s = _ramp(seed)
+        if s["yield_step"] > 1:
+            return seed, s
+    pytest.fail(f"no ramp of seeds {RAMP_SEEDS} yielded by τ/p = 0.06")
+
+
+def test_shear_ramp_detects_a_plastic_rearrangement(yielding_seed):
+    """64 spheres sheared in steps of τ/p = 0.01: where the criterion (a strain jump) reports
+    yield, the grains' non-affine motion, an independent signal, jumps by far more than in the
+    elastic steps before it."""
+    _, s = yielding_seed
     k = s["yield_step"]
-    assert k > 1, s["nonaffine_rms"]
     eps = np.array(s["shear_strain"])
     de = np.abs(np.diff(np.concatenate([[0.0], eps])))
     assert de[k - 1] > 5 * np.median(de[:k - 1])
@@ -133,17 +172,14 @@ def test_shear_ramp_detects_a_plastic_rearrangement():
     assert s["shear_modulus"] > 0
 
 
-def test_shear_events_of_a_stored_run_match_its_summary(tmp_path):
+def test_shear_events_of_a_stored_run_match_its_summary(tmp_path, yielding_seed):
     """The figures recomputed from a run file's stages (for plots and older files) are the
     ones the run itself reported."""
     from granular.io.hdf5 import read_run
     from granular.protocols.shear import shear_events
 
-    spec = RunSpec.from_data(_spheres(
-        protocol={"kind": "shear-ramp", "max_ratio": 0.06, "steps": 6, "back": True},
-        convergence={"force": 1e-8, "stress": 1e-8, "max_iterations": 20000}))
     out = tmp_path / "ramp.h5"
-    s = granular.run(spec, out=out).summary
+    s = _ramp(yielding_seed[0], back=True, out=out)
     ev = shear_events(read_run(out))
     assert s["yield_step"] > 0
     for key, val in ev.items():
