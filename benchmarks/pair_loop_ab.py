@@ -14,8 +14,8 @@ given this tree's packed shape tables, so the other tree must share their layout
 
 Usage::
 
-    git worktree add /tmp/base <commit>
-    python benchmarks/pair_loop_ab.py --base /tmp/base --states tetrahedron:1600 cube:1600 tetrahedron:400
+    git worktree add runs/base <commit>
+    python benchmarks/pair_loop_ab.py --base runs/base --states tetrahedron:1600 cube:1600 tetrahedron:400
 """
 from __future__ import annotations
 
