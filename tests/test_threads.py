@@ -90,7 +90,7 @@ def test_culling_blocks_keep_every_pair_decision(m):
     list mixes pairs that each of the two tests rejects, one grain has a NaN position (its pairs
     pass both tests, as before the passes, and the face-normal test rejects them), and the
     serial and the parallel loop agree to the byte."""
-    args, sp = _scene()
+    args, _ = _scene()
     (voff, verts, foff, normals, offsets, goff, gvmap, gnbr, gflab, vol, rad, species, pos, ori, cell,
      pi, pj, shift, modulus) = args
     ref = np.zeros(clip.RESULT_SIZE)
