@@ -26,6 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .broadphase.base import VerletList
+from .kernels import fixed as fx
 from .kernels.cell3 import (floored_inverse_stiffness, geometry, max_displacement, max_row_norm,
                             metric_derivative, strain_radius)
 from .kernels.rotation import compose_rotvec, rotvec_gradient
@@ -74,12 +75,12 @@ def metric_derivative_internal(h: np.ndarray, virial: np.ndarray) -> np.ndarray:
     Solves the Sylvester equation ``h X + X h = sym(-h⁻¹ Wᵀ)`` in the eigenbasis
     of the symmetric ``h``.  Exact also when ``W`` is not symmetric.
     """
-    lam, Q = np.linalg.eigh(h)
-    M = -np.linalg.solve(h, virial.T)
+    lam, Q = fx.eigh3(h)
+    M = -fx.solve3(h, virial.T)
     G = 0.5 * (M + M.T)
-    Gp = Q.T @ G @ Q
+    Gp = fx.mm(fx.mm(Q.T, G), Q)
     Xp = Gp / (lam[:, None] + lam[None, :])
-    return Q @ Xp @ Q.T
+    return fx.mm(fx.mm(Q, Xp), Q.T)
 
 
 class EnthalpyProblem:
@@ -116,7 +117,7 @@ class EnthalpyProblem:
         # h_reduced = R h_sym: the symmetric parametrization may rotate the packing rigidly;
         # a deviatoric stress given in the caller's frame is rotated with it.
         self.frame_rotation = (np.eye(3) if np.array_equal(reduced.cell, state.cell)
-                               else reduced.cell @ np.linalg.inv(state.cell))
+                               else fx.mm(reduced.cell, fx.inv3(state.cell)))
         self.state0 = state
         potential = bound(potential, state.shapes, state.species)
         self.potential = potential
@@ -139,16 +140,16 @@ class EnthalpyProblem:
             self.q_ref = self.q_full[self.oriented_index].copy()
         else:
             self.q_full = None if state.orientations is None else state.orientations.copy()
-        g0 = state.cell.T @ state.cell
+        g0 = fx.mm(state.cell.T, state.cell)
         cell.bind(g0)
         self.h0 = state.cell.copy()
-        self.V0 = float(np.sqrt(np.linalg.det(g0)))
+        self.V0 = float(np.sqrt(fx.det3(g0)))
         tau = np.zeros((3, 3)) if deviatoric is None else np.asarray(deviatoric, dtype=float)
         Rf = self.frame_rotation
         if not np.array_equal(Rf, np.eye(3)):
-            tau = Rf.T @ tau @ Rf
-        h0inv = np.linalg.inv(self.h0)
-        self.T = 0.5 * self.V0 * h0inv @ tau @ h0inv.T
+            tau = fx.mm(fx.mm(Rf.T, tau), Rf)
+        h0inv = fx.inv3(self.h0)
+        self.T = fx.mm(fx.mm(0.5 * self.V0 * h0inv, tau), h0inv.T)
         self._deviatoric_load = bool(np.any(self.T))
         self.deviatoric = tau
         self.size = 3 * self.n + 3 * self.n_rot + cell.n_variables
@@ -202,7 +203,7 @@ class EnthalpyProblem:
         sigma = e["ev"].virial / e["V"]
         sigma = 0.5 * (sigma + sigma.T)
         Rf = self.frame_rotation
-        return sigma if np.array_equal(Rf, np.eye(3)) else Rf @ sigma @ Rf.T
+        return sigma if np.array_equal(Rf, np.eye(3)) else fx.mm(fx.mm(Rf, sigma), Rf.T)
 
     def caller_state(self, x: np.ndarray) -> State:
         """The packing at ``x`` in the frame and lattice basis of the state the problem
@@ -309,7 +310,7 @@ class EnthalpyProblem:
         s = x[self.sl_pos].reshape(self.n, 3)
         omega = x[self.sl_rot].reshape(self.n_rot, 3)
         try:
-            c = self.potential.contacts(s @ e["h"].T, self.orientations(omega), e["h"],
+            c = self.potential.contacts(fx.mm(s, e["h"].T), self.orientations(omega), e["h"],
                                         pl.i, pl.j, pl.shift)
         except NotImplementedError:
             return None
@@ -428,17 +429,17 @@ class EnthalpyProblem:
         ev, V = e["ev"], e["V"]
         res = self._core_residuals(e)
         sigma = ev.virial / V
-        lam = np.linalg.eigvalsh(0.5 * (sigma + sigma.T))
+        lam = fx.eigvalsh3(0.5 * (sigma + sigma.T))
         fc = ev.contact_force_sum / ev.n_contacts if ev.n_contacts else 0.0
-        h0inv = np.linalg.inv(self.h0)
-        green = 0.5 * (h0inv.T @ e["g"] @ h0inv - np.eye(3))
+        h0inv = fx.inv3(self.h0)
+        green = 0.5 * (fx.mm(fx.mm(h0inv.T, e["g"]), h0inv) - np.eye(3))
         res.update(
             enthalpy=float(e["value"]), energy=float(ev.energy), volume=V,
             p_int=float(np.trace(sigma) / 3.0),
             max_shear_ratio=float(0.5 * (lam[-1] - lam[0]) / self.pressure),
             mean_contact_force=float(fc),
             asymmetry=float(np.max(np.abs(sigma - sigma.T)) / self.pressure),
-            cell_strain=float(np.max(np.linalg.eigvalsh(0.5 * (green + green.T)))))
+            cell_strain=float(np.max(fx.eigvalsh3(0.5 * (green + green.T)))))
         return res
 
     def check(self, x: np.ndarray) -> Check:
@@ -464,5 +465,5 @@ class EnthalpyProblem:
         if pl is None or not len(pl):
             return 0
         s = x[self.sl_pos].reshape(self.n, 3)
-        d = (s[pl.j] - s[pl.i] + pl.shift) @ e["h"].T
+        d = fx.mm(s[pl.j] - s[pl.i] + pl.shift, e["h"].T)
         return int(np.count_nonzero(np.einsum("ij,ij->i", d, d) <= (1e-9 * self._min_radius) ** 2))

@@ -15,6 +15,7 @@ import numpy as np
 
 from . import registry
 from .enthalpy import EnthalpyProblem, StepLimits, Tolerances
+from .kernels import fixed
 from .results import RunResult
 from .spec import FileStart, RunSpec
 from .state import State
@@ -113,7 +114,7 @@ class Simulation:
         if init.cell_strain > 0:  # drawn last: a cubic start draws what it always drew
             e = rng.uniform(-init.cell_strain, init.cell_strain, (3, 3))
             h = np.eye(3) + 0.5 * (e + e.T)
-            h *= L / np.linalg.det(h) ** (1.0 / 3.0)
+            h *= L / fixed.det3(h) ** (1.0 / 3.0)
         return State(h, frac, q, self.species.copy(), list(self.shapes))
 
     def stage_analyses(self, entries) -> list:

@@ -6,12 +6,19 @@ from dataclasses import dataclass, field
 import numpy as np
 
 
+def _fixed():
+    """granular.kernels.fixed (numba), imported on first use."""
+    from .kernels import fixed
+    return fixed
+
+
 def symmetric_sqrt(g: np.ndarray) -> np.ndarray:
     """The symmetric positive root ``h = g^(1/2)`` of a metric (3, 3)."""
-    lam, Q = np.linalg.eigh(g)
-    if lam[0] <= 0 or not np.all(np.isfinite(lam)):
+    fx = _fixed()
+    lam, Q = fx.eigh3(np.asarray(g, dtype=float))
+    if not np.all(np.isfinite(lam)) or lam[0] <= 0:
         raise FloatingPointError(f"metric is not positive definite (eigenvalues {lam})")
-    return (Q * np.sqrt(lam)) @ Q.T
+    return fx.mm(Q * np.sqrt(lam), np.ascontiguousarray(Q.T))
 
 
 @dataclass
@@ -55,12 +62,12 @@ class State:
     @property
     def volume(self) -> float:
         """Cell volume ``|det h|``."""
-        return float(abs(np.linalg.det(self.cell)))
+        return float(abs(_fixed().det3(np.asarray(self.cell, dtype=float))))
 
     @property
     def positions(self) -> np.ndarray:
         """Cartesian centroids ``r = h s``, shape (N, 3)."""
-        return self.fractional @ self.cell.T
+        return _fixed().mm(np.asarray(self.fractional, dtype=float), np.asarray(self.cell, dtype=float).T)
 
     @property
     def grain_volume(self) -> float:
@@ -104,7 +111,8 @@ class State:
 
     def reduction_basis(self) -> np.ndarray:
         """The unimodular ``M`` (integer, det +1) of :meth:`reduced`: ``h_reduced = h M``."""
-        h = self.cell.copy()
+        dot = _fixed().dot
+        h = np.array(self.cell, dtype=float)
         M = np.eye(3, dtype=np.int64)
         for _ in range(100):
             changed = False
@@ -112,7 +120,7 @@ class State:
                 for b in range(3):
                     if a == b:
                         continue
-                    k = int(np.rint(h[:, a] @ h[:, b] / (h[:, b] @ h[:, b])))
+                    k = int(np.rint(dot(h[:, a], h[:, b]) / dot(h[:, b], h[:, b])))
                     if k != 0:
                         h[:, a] -= k * h[:, b]
                         M[:, a] -= k * M[:, b]
@@ -150,9 +158,12 @@ class State:
             rot = Rotation.from_matrix(R) * Rotation.from_quat(q[:, [1, 2, 3, 0]])
             q = rot.as_quat()[:, [3, 0, 1, 2]]
         identity = np.array_equal(M, np.eye(3))
-        s = self.fractional if identity else np.linalg.solve(M.astype(float), self.fractional.T).T
-        cell = self.cell.copy() if identity else self.cell @ M
-        return State(cell if np.array_equal(R, np.eye(3)) else R @ cell, s.copy(), q, self.species.copy(),
+        fx = _fixed()
+        # M⁻¹ of a unimodular integer matrix is integer: the adjugate gives it exactly
+        s = self.fractional if identity else fx.mm(np.asarray(self.fractional, dtype=float),
+                                                   np.ascontiguousarray(fx.inv3(M.astype(float)).T))
+        cell = self.cell.copy() if identity else fx.mm(np.asarray(self.cell, dtype=float), M.astype(float))
+        return State(cell if np.array_equal(R, np.eye(3)) else fx.mm(R, cell), s.copy(), q, self.species.copy(),
                      list(self.shapes))
 
     def symmetrized(self) -> "State":
@@ -160,9 +171,11 @@ class State:
 
         ``h = R h_sym`` (polar decomposition); Cartesian positions and
         orientations are rotated by ``Rᵀ`` so the packing is unchanged."""
-        g = self.cell.T @ self.cell
+        fx = _fixed()
+        h = np.asarray(self.cell, dtype=float)
+        g = fx.mm(h.T, h)
         hs = symmetric_sqrt(g)
-        R = self.cell @ np.linalg.inv(hs)
+        R = fx.mm(h, fx.inv3(hs))
         if np.allclose(R, np.eye(3), atol=1e-13):
             return self.copy()
         out = self.transformed(R.T, np.eye(3, dtype=np.int64))

@@ -21,6 +21,7 @@ from granular._numba import threads
 from granular.broadphase.brute import BruteForce
 from granular.cells.metric import VariableCell, _COLS, _EYE, _ROWS, _WEIGHTS
 from granular.kernels import cell3, pairs as kpairs
+from granular.kernels.fixed import eigvalsh3
 from granular.kernels.lattice import to_cartesian
 from granular.kernels.spheres import harmonic_lattice, harmonic_lattice_parallel
 from granular.potentials.base import BoundPotential
@@ -199,8 +200,12 @@ def test_variable_cell_kernels_are_the_numpy_expressions():
         hinv = np.linalg.inv(hr)
         dg = cell.direction(xc)
         M = 0.5 * hinv @ dg @ hinv
-        ev = np.linalg.eigvalsh(0.5 * (M + M.T))
+        # the eigenvalues are granular's own Jacobi (one rounding order on every CPU; LAPACK's
+        # agree to rounding, tests/test_fixed.py), the products BLAS's FMA chain
+        ev = eigvalsh3(0.5 * (M + M.T))
         _same(cell3.strain_radius(hinv, dg), max(abs(ev[0]), abs(ev[2])), exact)
+        lapack = np.linalg.eigvalsh(0.5 * (M + M.T))
+        _same(cell3.strain_radius(hinv, dg), max(abs(lapack[0]), abs(lapack[2])), False)
 
 
 def test_geometry_refuses_a_non_finite_metric():

@@ -133,10 +133,11 @@ def test_steps_within_the_tolerance_are_not_yield():
 
 
 #: Seeds tried, in order, for a 64-sphere packing whose shear ramp to τ/p = 0.06 yields by the
-#: criterion (docs/physics.md): whether one does depends on the realization, which depends on
-#: the machine's BLAS (seed 3 yields at step 4 on an AVX-512 machine; seeds 2 and 6 of the first
-#: six yield on an AVX2 one).
-RAMP_SEEDS = (3, 2, 6, 1, 4, 5, 7, 8)
+#: criterion (docs/physics.md) after its first step: whether one does depends on the
+#: realization.  With one rounding order on every CPU (granular.kernels.fixed) seeds 11, 15,
+#: 16, 18, 22 and 23 of 1–24 do (seed 11 at step 2); the rest follow in case a change of the
+#: optimizer moves the realizations (the chance that none of 24 yields is then about 0.1 %).
+RAMP_SEEDS = (11, 15, 22, *[s for s in range(1, 25) if s not in (11, 15, 22)])
 
 
 def _ramp(seed, back=False, out=None):
@@ -149,7 +150,8 @@ def _ramp(seed, back=False, out=None):
 @pytest.fixture(scope="module")
 def yielding_seed():
     """The first of :data:`RAMP_SEEDS` whose ramp yields after its first step (one must: 64
-    spheres at p = 1e-3 yield below τ/p = 0.06 in about a third of the realizations)."""
+    spheres at p = 1e-3 yield below τ/p = 0.06 after the first step in about a quarter of the
+    realizations, 6 of seeds 1–24)."""
     for seed in RAMP_SEEDS:
         s = _ramp(seed)
         if s["yield_step"] > 1:

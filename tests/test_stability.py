@@ -302,15 +302,19 @@ def fcc_radius(p: float) -> float:
 
 
 def test_single_sphere_fcc_exact_contact_matches_analytic_density():
-    """One sphere in the fcc primitive cell, exactly touching its 12 images: no contact at the
-    start (E = 0), then compressed to the analytic density of a harmonic fcc crystal."""
+    """One sphere in the fcc primitive cell, exactly touching its 12 images: no overlap at the
+    start beyond rounding, then compressed to the analytic density of a harmonic fcc crystal.
+
+    "Exactly touching" holds to rounding only: the cell is made symmetric first (h = R h_s, an
+    eigendecomposition), so an image distance can come out an ulp short of 1, which counts a
+    contact of energy ~1e-32 (the bits depend on the eigensolver's rounding)."""
     spec = spec_of(grains({"kind": "sphere", "diameter": 1.0}, 1), 1e-3,
                    convergence={"force": 1e-10, "stress": 1e-10})
     h = np.array([[0, 1, 1], [1, 0, 1], [1, 1, 0]]) / math.sqrt(2)      # nearest image at distance 1
     sim = Simulation(spec)
     pb = sim.problem(State(h, np.array([[0.3, 0.3, 0.3]]), None, np.zeros(1, int), sim.shapes), 1e-3, Z3)
     r0 = pb.residuals(pb.x0)
-    assert r0["energy"] == 0.0 and r0["n_contacts"] == 0
+    assert r0["energy"] <= 1e-28                             # overlaps of at most a few ulps
     res, rr, wall = minimize(pb)
     record("1 sphere, fcc cell at exact contact", {**rr, "converged": res.converged, "message": res.message,
                                                    "iterations": res.iterations}, wall)

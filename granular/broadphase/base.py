@@ -17,6 +17,12 @@ from pydantic import Field
 from .._plugin import Parameters, Plugin
 
 
+def _inv3(h):
+    """``h⁻¹`` with one rounding order on every CPU (:mod:`granular.kernels.fixed`)."""
+    from ..kernels.fixed import inv3
+    return inv3(np.asarray(h, dtype=float))
+
+
 @dataclass
 class PairList:
     """Candidate pairs.
@@ -85,7 +91,8 @@ class BroadPhase(Plugin, ABC):
 def perpendicular_widths(cell: np.ndarray) -> np.ndarray:
     """Distances between opposite faces of the cell, shape (3,): ``1/|b_a|``
     with ``b_a`` the reciprocal vectors (rows of ``h⁻¹``)."""
-    inv = np.linalg.inv(cell)
+    from ..kernels.fixed import inv3
+    inv = inv3(np.asarray(cell, dtype=float))
     return 1.0 / np.linalg.norm(inv, axis=1)
 
 
@@ -118,7 +125,7 @@ class VerletList:
             self.pairs = self.broad_phase.pairs(fractional, cell, self.radii, self.margin)
             self._s0 = fractional.copy()
             self._h0 = cell.copy()
-            self._h0inv = np.linalg.inv(cell)
+            self._h0inv = _inv3(cell)
             self.builds += 1
         return self.pairs
 
@@ -148,5 +155,5 @@ class VerletList:
             return
         self._s0 = np.ascontiguousarray(snap["s0"], dtype=float)
         self._h0 = np.ascontiguousarray(snap["h0"], dtype=float)
-        self._h0inv = np.linalg.inv(self._h0)
+        self._h0inv = _inv3(self._h0)
         self.pairs = self.broad_phase.pairs(self._s0, self._h0, self.radii, self.margin)

@@ -102,8 +102,9 @@ class BruteForce(BroadPhase):
         m = image_range(h, cutoff)
         images = np.array(list(itertools.product(*(range(-ma, ma + 1) for ma in m))),
                           dtype=np.float64)                          # (K, 3)
-        x = sw @ h.T                                                  # (N, 3)
-        shifts = images @ h.T                                         # (K, 3)
+        from ..kernels.fixed import mm
+        x = mm(sw, h.T)                                               # (N, 3) = sw hᵀ
+        shifts = mm(images, h.T)                                      # (K, 3)
         idx = np.arange(n_grains)
         out_i, out_j, out_n = [], [], []
         rows = max(1, self.block // (n_grains * len(images)))

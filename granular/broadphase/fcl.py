@@ -128,7 +128,8 @@ class FCLBroadPhase(BroadPhase):
         if 2.0 * rho.max() <= 0.0:
             return empty_pairs()
         grain, image = ghost_images(sw, h, rho + rho.max())
-        pos = (sw[grain] + image) @ h.T                                   # (K, 3)
+        from ..kernels.fixed import mm
+        pos = mm(sw[grain] + image, h.T)                                  # (K, 3)
 
         objs = [fcl.CollisionObject(fcl.Sphere(float(rho[g])), fcl.Transform(x))
                 for g, x in zip(grain.tolist(), pos)]
@@ -180,7 +181,7 @@ class FCLBroadPhase(BroadPhase):
 
         ga, gb = grain[oa], grain[ob]
         nprime = image[ob] - image[oa]                  # separation h (sw_b - sw_a + n')
-        d = (sw[gb] - sw[ga] + nprime) @ h.T
+        d = mm(sw[gb] - sw[ga] + nprime, h.T)
         lim = r[ga] + r[gb] + margin
         hit = np.einsum("ij,ij->i", d, d) < lim * lim
         ga, gb, nprime = ga[hit], gb[hit], nprime[hit]

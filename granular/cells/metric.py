@@ -49,6 +49,17 @@ def _vector():
     return _vector_kernels
 
 
+_fixed_kernels = None
+
+
+def _fixed():
+    global _fixed_kernels
+    if _fixed_kernels is None:
+        from ..kernels import fixed
+        _fixed_kernels = fixed
+    return _fixed_kernels
+
+
 def _entry_weight(a: int, b: int) -> float:
     return 1.0 if a == b else 2.0
 
@@ -100,8 +111,8 @@ class MaskedCell(Cell):
         return dg
 
     def residuals(self, D, g, pressure, ginv=None, volume=None):
-        V = np.sqrt(np.linalg.det(g)) if volume is None else volume
-        ginv = np.linalg.inv(g) if ginv is None else ginv
+        V = np.sqrt(_fixed().det3(g)) if volume is None else volume
+        ginv = _fixed().inv3(g) if ginv is None else ginv
         out = []
         for a, b in self._index:
             scale = 0.5 * pressure * V * np.sqrt(ginv[a, a] * ginv[b, b])
@@ -155,8 +166,9 @@ class VariableCell(Cell):
         return e
 
     def variables(self, g):
-        hinv = np.linalg.inv(self._hr)
-        e = 0.5 * (hinv @ g @ hinv - np.eye(3))
+        fx = _fixed()
+        hinv = fx.inv3(self._hr)
+        e = 0.5 * (fx.mm(fx.mm(hinv, g), hinv) - np.eye(3))
         return e[_ROWS, _COLS].copy()
 
     # metric, direction, gradient and residuals run once or more per iteration: they are
@@ -177,15 +189,15 @@ class VariableCell(Cell):
     def residuals(self, D, g, pressure, ginv=None, volume=None):
         # A = hr @ D @ hr; B = hr @ ginv @ hr; d = np.diag(B)
         # np.abs(A[_ROWS, _COLS]) / (0.5 * pressure * V * np.sqrt(d[_ROWS] * d[_COLS]))
-        V = np.sqrt(np.linalg.det(g)) if volume is None else volume
-        ginv = np.linalg.inv(g) if ginv is None else ginv
+        V = np.sqrt(_fixed().det3(g)) if volume is None else volume
+        ginv = _fixed().inv3(g) if ginv is None else ginv
         return _kernels().variable_residuals(self._hr, np.ascontiguousarray(D, dtype=float),
                                              np.ascontiguousarray(ginv, dtype=float), float(pressure),
                                              float(V))
 
     def curvature(self, g, bulk_stiffness, ginv=None):
         # B = hr @ ginv @ hr  ((I + 2ε)⁻¹); d = np.diag(B); _WEIGHTS * bulk * d[_ROWS] * d[_COLS]
-        ginv = np.linalg.inv(g) if ginv is None else ginv
+        ginv = _fixed().inv3(g) if ginv is None else ginv
         return _kernels().variable_curvature(self._hr, np.ascontiguousarray(ginv, dtype=float),
                                              float(bulk_stiffness))
 
@@ -224,7 +236,7 @@ class FixedShapeCell(Cell):
         return dxc[0] * self.g_ref
 
     def residuals(self, D, g, pressure, ginv=None, volume=None):
-        V = np.sqrt(np.linalg.det(g)) if volume is None else volume
+        V = np.sqrt(_fixed().det3(g)) if volume is None else volume
         c = np.trace(g) / np.trace(self.g_ref)
         return np.array([abs(np.sum(D * self.g_ref)) / (1.5 * pressure * V / c)])
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 import numpy as np
 
 from .._numba import jit
+from .fixed import eigh3, eigvalsh3
 from .lattice import fma
 
 
@@ -16,7 +17,7 @@ def geometry(g):
         for b in range(3):
             if not np.isfinite(g[a, b]):
                 return np.zeros((3, 3)), np.zeros((3, 3)), np.zeros((3, 3)), -1.0, np.zeros(3), np.eye(3)
-    mu, Q = np.linalg.eigh(g)
+    mu, Q = eigh3(g)
     if not mu[0] > 0.0:
         return np.zeros((3, 3)), np.zeros((3, 3)), np.zeros((3, 3)), -1.0, mu, Q
     lam = np.sqrt(mu)
@@ -43,13 +44,13 @@ def geometry(g):
 @jit
 def metric_derivative(lam, Q, hinv, virial, pressure, V, ginv, T):
     """``D = X + ½ p V g⁻¹ + T`` with ``h X + X h = sym(-h⁻¹ Wᵀ)`` (exact, any ``W``)."""
-    M = -(hinv @ virial.T)
+    M = -mm3(hinv, virial.T)
     G = 0.5 * (M + M.T)
-    Gp = Q.T @ G @ Q
+    Gp = mm3(mm3(Q.T, G), Q)
     for a in range(3):
         for b in range(3):
             Gp[a, b] /= lam[a] + lam[b]
-    X = Q @ Gp @ Q.T
+    X = mm3(mm3(Q, Gp), Q.T)
     return X + 0.5 * pressure * V * ginv + T
 
 
@@ -81,8 +82,8 @@ def max_displacement(ds, h):
 @jit
 def verlet_still_valid(s, s0, h, h0inv, reach, margin):
     """The Verlet criterion of :class:`granular.broadphase.base.VerletList`."""
-    A = h @ h0inv
-    ev = np.linalg.eigvalsh(A.T @ A)
+    A = mm3(h, h0inv)
+    ev = eigvalsh3(mm3(A.T, A))
     stretch = np.sqrt(max(ev[0], 0.0))
     m = 0.0
     for k in range(s.shape[0]):
@@ -123,7 +124,7 @@ def floored_inverse_stiffness(stiffness, gdiag, out):
 def spectral_radius_sym(a):
     """Largest |eigenvalue| of the symmetric part of a 3×3 matrix."""
     s = 0.5 * (a + a.T)
-    ev = np.linalg.eigvalsh(s)
+    ev = eigvalsh3(s)
     return max(abs(ev[0]), abs(ev[2]))
 
 

@@ -24,7 +24,8 @@ from .._numba import jit
 from .cell3 import (floored_inverse_stiffness, geometry, max_displacement, max_row_norm,
                     metric_derivative, strain_radius, variable_curvature, variable_direction,
                     variable_gradient, variable_metric, variable_residuals, verlet_still_valid)
-from .lbfgs import ACCEPT, UPPER, _dot, memory_slots, next_trial, trial_verdict, two_loop, update
+from .fixed import dot   # the fixed-order dot product (the same bits on every CPU)
+from .lbfgs import ACCEPT, UPPER, memory_slots, next_trial, trial_verdict, two_loop, update
 from .spheres import harmonic_lattice
 from .vector import all_finite, all_positive_finite, same_vector, trial_point
 
@@ -120,7 +121,7 @@ def sphere_lbfgs_step(x, f0, g0, n, hr, diameters, epsilon, pair_i, pair_j, pair
     if not all_positive_finite(D) or count == 0:
         return FALLBACK, 0, 0, D, x, False, 0.0, no_evaluation(), 0.0, 0.0
     d = two_loop(S, Y, rho, memory_slots(head, count, S.shape[0]), g0, D)
-    dphi0 = _dot(g0, d)
+    dphi0 = dot(g0, d)
     if not (np.isfinite(dphi0) and dphi0 < 0.0):
         return FALLBACK, 0, 0, D, x, False, 0.0, no_evaluation(), 0.0, 0.0
     # EnthalpyProblem.max_step: displacement and strain caps (no rotations)
@@ -164,7 +165,7 @@ def sphere_lbfgs_step(x, f0, g0, n, hr, diameters, epsilon, pair_i, pair_j, pair
         seen = xt
         if not (np.isfinite(ft) and all_finite(gt)):
             return FALLBACK, 0, 0, D, x, False, 0.0, no_evaluation(), 0.0, 0.0
-        dphi = _dot(gt, d)
+        dphi = dot(gt, d)
         if not np.isfinite(dphi):
             return FALLBACK, 0, 0, D, x, False, 0.0, no_evaluation(), 0.0, 0.0
         verdict = trial_verdict(ft, dphi, alpha, f0, dphi0, c1, c2, eps_f)

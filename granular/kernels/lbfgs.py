@@ -4,11 +4,8 @@ from __future__ import annotations
 import numpy as np
 
 from .._numba import jit
-
-
-@jit
-def _dot(a, b):
-    return np.dot(a, b)
+from .fixed import dot, norm  # noqa: F401  (dot and norm for the Python step)
+from .fixed import dot as _dot
 
 
 @jit

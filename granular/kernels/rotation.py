@@ -114,10 +114,6 @@ def quat_to_matrix_np(q: np.ndarray) -> np.ndarray:
 
 def random_quaternions(rng: np.random.Generator, n: int) -> np.ndarray:
     """Uniformly distributed unit quaternions (Shoemake), shape (n, 4), w ≥ 0."""
+    from .fixed import sincos_quaternions   # libm's sin/cos: the same bits on every CPU
     u1, u2, u3 = rng.random((3, n))
-    q = np.stack([np.sqrt(u1) * np.cos(2 * np.pi * u3),
-                  np.sqrt(1 - u1) * np.sin(2 * np.pi * u2),
-                  np.sqrt(1 - u1) * np.cos(2 * np.pi * u2),
-                  np.sqrt(u1) * np.sin(2 * np.pi * u3)], axis=1)
-    q *= np.where(q[:, :1] < 0, -1.0, 1.0)
-    return q
+    return sincos_quaternions(u1, u2, u3)

@@ -1,11 +1,11 @@
-"""Sparse triangular solves with three right-hand sides (numba), for a factorized preconditioner.
+"""Sparse LDLᵀ factorization and triangular solves with three right-hand sides (numba), for the
+contact-network preconditioner (:class:`~granular.optimizers.precon.ContactPreconditioner`).
 
-SuperLU's own ``solve`` costs several times the flops of its factors at the sizes of a
-packing's contact network (its supernodal dense kernels do not pay for a graph Laplacian's
-thin supernodes), so :class:`~granular.optimizers.precon.ContactPreconditioner` keeps the
-factors ``L``, ``U`` (CSC, strict parts and diagonals apart, :func:`strict_part`) and solves
-with :func:`lu_solve3`: column-oriented, one pass over each factor for the three lattice
-components, the order of operations fixed (serial, bit-identical for any thread count).
+Both are serial loops whose operations are fixed by the matrix and its ordering, so a run is
+the same bits for any thread count and on any CPU.  SuperLU's numeric factorization calls
+BLAS kernels that OpenBLAS picks per CPU type (other rounding on another machine), and its own
+``solve`` costs several times the flops of its factors at the sizes of a packing's contact
+network (its supernodal dense kernels do not pay for a graph Laplacian's thin supernodes).
 """
 from __future__ import annotations
 
@@ -14,84 +14,131 @@ import numpy as np
 from .._numba import jit
 
 
+# --------------------------------------------------------------------------------------
+# LDLᵀ of a symmetric positive definite matrix (T. A. Davis, "Algorithm 849: a concise
+# sparse Cholesky factorization package", ACM TOMS 31, 2005): the up-looking form, whose
+# operations are fixed by the matrix's pattern and the ordering alone.  SuperLU's numeric
+# factorization calls BLAS, whose kernels round differently per CPU type; this does not.
+# --------------------------------------------------------------------------------------
 @jit
-def strict_part(ptr, idx, val, lower):
-    """The strictly lower (``lower``) or upper part of a CSC triangle and its diagonal.
+def ldl_factor(ptr, idx, val):
+    """``A = L D Lᵀ`` for a symmetric CSC ``A`` (n × n, both triangles or the upper one;
+    entries below the diagonal are ignored).
 
-    Returns ``(ptr, idx, val, diagonal)``: the CSC arrays of the strict part, entries in
-    their stored order, and the diagonal values; ``diagonal[j]`` is NaN where column ``j``
-    stores no diagonal entry (the caller refuses such a factor).
-    """
+    Returns ``(l_ptr, l_idx, l_val, d, ok)``: the strictly lower, unit-diagonal ``L`` in CSC
+    (rows ascending within a column), the diagonal ``d`` and whether every pivot was
+    positive and finite (``ok`` False: the matrix is not positive definite)."""
     n = ptr.shape[0] - 1
-    count = 0
-    for j in range(n):
-        for p in range(ptr[j], ptr[j + 1]):
+    parent = np.empty(n, np.int64)
+    flag = np.empty(n, np.int64)
+    lnz = np.zeros(n, np.int64)
+    for k in range(n):          # symbolic: elimination tree and column counts
+        parent[k] = -1
+        flag[k] = k
+        for p in range(ptr[k], ptr[k + 1]):
             i = idx[p]
-            if (lower and i > j) or (not lower and i < j):
-                count += 1
-    sptr = np.empty(n + 1, np.int64)
-    sidx = np.empty(count, np.int64)
-    sval = np.empty(count)
-    diag = np.full(n, np.nan)
-    q = 0
-    for j in range(n):
-        sptr[j] = q
-        for p in range(ptr[j], ptr[j + 1]):
+            if i < k:
+                while flag[i] != k:
+                    if parent[i] == -1:
+                        parent[i] = k
+                    lnz[i] += 1
+                    flag[i] = k
+                    i = parent[i]
+    l_ptr = np.empty(n + 1, np.int64)
+    l_ptr[0] = 0
+    for k in range(n):
+        l_ptr[k + 1] = l_ptr[k] + lnz[k]
+    nnz = l_ptr[n]
+    l_idx = np.empty(nnz, np.int64)
+    l_val = np.empty(nnz)
+    d = np.empty(n)
+    y = np.zeros(n)
+    pattern = np.empty(n, np.int64)
+    for k in range(n):
+        lnz[k] = 0
+    ok = True
+    for k in range(n):          # numeric: row k of L from the rows above it
+        top = n
+        flag[k] = k
+        for p in range(ptr[k], ptr[k + 1]):
             i = idx[p]
-            if i == j:
-                diag[j] = val[p]
-            elif (lower and i > j) or (not lower and i < j):
-                sidx[q] = i
-                sval[q] = val[p]
-                q += 1
-    sptr[n] = q
-    return sptr, sidx, sval, diag
-
-
-@jit(inline=True)
-def _eliminate_column(z, j, ptr, idx, val, diag):
-    """Column ``j`` of a triangular solve: ``z_j /= d_j``, then ``z_i -= v z_j`` over the
-    column's strict entries in their stored order (three right-hand sides)."""
-    d = diag[j]
-    z0 = z[j, 0] / d
-    z1 = z[j, 1] / d
-    z2 = z[j, 2] / d
-    z[j, 0] = z0
-    z[j, 1] = z1
-    z[j, 2] = z2
-    for p in range(ptr[j], ptr[j + 1]):
-        i = idx[p]
-        v = val[p]
-        z[i, 0] -= v * z0
-        z[i, 1] -= v * z1
-        z[i, 2] -= v * z2
+            if i <= k:
+                y[i] += val[p]
+                length = 0
+                while flag[i] != k:
+                    pattern[length] = i
+                    length += 1
+                    flag[i] = k
+                    i = parent[i]
+                while length > 0:
+                    top -= 1
+                    length -= 1
+                    pattern[top] = pattern[length]
+        dk = y[k]
+        y[k] = 0.0
+        while top < n:
+            i = pattern[top]
+            yi = y[i]
+            y[i] = 0.0
+            p2 = l_ptr[i] + lnz[i]
+            for p in range(l_ptr[i], p2):
+                y[l_idx[p]] -= l_val[p] * yi
+            lki = yi / d[i]
+            dk -= lki * yi
+            l_idx[p2] = k
+            l_val[p2] = lki
+            lnz[i] += 1
+            top += 1
+        d[k] = dk
+        if not (dk > 0.0 and np.isfinite(dk)):
+            ok = False
+    return l_ptr, l_idx, l_val, d, ok
 
 
 @jit
-def lu_solve3(l_ptr, l_idx, l_val, l_diag, u_ptr, u_idx, u_val, u_diag, perm_r, perm_c, b):
-    """``x = A⁻¹ b`` for ``Pr A Pc = L U`` (SuperLU's convention), ``b`` (n, 3).
-
-    ``*_ptr, *_idx, *_val`` are the CSC arrays of the strict parts of ``L`` (lower) and
-    ``U`` (upper) (:func:`strict_part`), ``*_diag`` their diagonals;
-    ``(Pr b)[perm_r[i]] = b[i]`` and ``x[i] = (Pc⁻¹ x)[perm_c[i]]``.  Each column's
-    operations (``z_j /= d_j``, then ``z_i -= v z_j`` over the column's entries in order)
-    are those of the textbook column-oriented substitution, for each right-hand side.
-    """
+def ldl_solve3(l_ptr, l_idx, l_val, d, perm, b):
+    """``x = A⁻¹ b`` for ``P A Pᵀ = L D Lᵀ`` (:func:`ldl_factor` of the matrix permuted by
+    ``perm``: row ``k`` of ``P A Pᵀ`` is row ``perm[k]`` of ``A``), ``b`` (n, 3): forward
+    substitution by columns of ``L``, the division by ``d``, backward substitution by rows
+    of ``Lᵀ``; the order of operations fixed (serial)."""
     n = b.shape[0]
     z = np.empty((n, 3))
-    for i in range(n):
-        r = perm_r[i]
-        z[r, 0] = b[i, 0]
-        z[r, 1] = b[i, 1]
-        z[r, 2] = b[i, 2]
-    for j in range(n):   # L z' = z, column by column
-        _eliminate_column(z, j, l_ptr, l_idx, l_val, l_diag)
-    for j in range(n - 1, -1, -1):   # U y = z', columns from the last
-        _eliminate_column(z, j, u_ptr, u_idx, u_val, u_diag)
+    for k in range(n):
+        r = perm[k]
+        z[k, 0] = b[r, 0]
+        z[k, 1] = b[r, 1]
+        z[k, 2] = b[r, 2]
+    for j in range(n):
+        z0 = z[j, 0]
+        z1 = z[j, 1]
+        z2 = z[j, 2]
+        for p in range(l_ptr[j], l_ptr[j + 1]):
+            i = l_idx[p]
+            v = l_val[p]
+            z[i, 0] -= v * z0
+            z[i, 1] -= v * z1
+            z[i, 2] -= v * z2
+    for j in range(n):
+        z[j, 0] /= d[j]
+        z[j, 1] /= d[j]
+        z[j, 2] /= d[j]
+    for j in range(n - 1, -1, -1):
+        s0 = z[j, 0]
+        s1 = z[j, 1]
+        s2 = z[j, 2]
+        for p in range(l_ptr[j], l_ptr[j + 1]):
+            i = l_idx[p]
+            v = l_val[p]
+            s0 -= v * z[i, 0]
+            s1 -= v * z[i, 1]
+            s2 -= v * z[i, 2]
+        z[j, 0] = s0
+        z[j, 1] = s1
+        z[j, 2] = s2
     x = np.empty((n, 3))
-    for i in range(n):
-        r = perm_c[i]
-        x[i, 0] = z[r, 0]
-        x[i, 1] = z[r, 1]
-        x[i, 2] = z[r, 2]
+    for k in range(n):
+        r = perm[k]
+        x[r, 0] = z[k, 0]
+        x[r, 1] = z[k, 1]
+        x[r, 2] = z[k, 2]
     return x

@@ -18,6 +18,13 @@ from .base import (Optimizer, OptimizerParams, Point, Problem, StepOutcome, eval
                    preconditioner)
 
 
+def dot(a, b) -> float:
+    """The fixed-order dot product (:func:`granular.kernels.fixed.dot`; numba, imported on first use)."""
+    from ..kernels.fixed import dot as _dot
+
+    return _dot(a, b)
+
+
 class FIREParams(OptimizerParams):
     """Parameters of :class:`FIRE` (defaults: Guénolé et al. 2020, Table 1).
 
@@ -156,7 +163,7 @@ class FIRE(Optimizer):
         x, g = point.x, point.gradient
         st.steps += 1
         F = -g
-        P = float(F @ st.v)
+        P = dot(F, st.v)
         back = None
         if P > 0.0:
             st.n_pos += 1
@@ -184,9 +191,9 @@ class FIRE(Optimizer):
         MF = Minv * F
         v = st.v
         v += dt * MF
-        fnorm = float(np.sqrt(F @ MF))             # |M^{-1/2} F|
+        fnorm = float(np.sqrt(dot(F, MF)))             # |M^{-1/2} F|
         if fnorm > 0.0 and alpha > 0.0:
-            vnorm = float(np.sqrt(v @ (v / Minv)))  # |M^{1/2} v|
+            vnorm = float(np.sqrt(dot(v, v / Minv)))  # |M^{1/2} v|
             v = (1.0 - alpha) * v + (alpha * vnorm / fnorm) * MF
         dx = dt * v
         if back is not None:
@@ -229,5 +236,5 @@ class FIRE(Optimizer):
         _, g1, finite = evaluate(problem, x + h * d)
         if not finite:
             return 0.0, 1
-        kappa = float(d @ (g1 - g)) / (h * float(d @ (d / D)))
+        kappa = dot(d, g1 - g) / (h * dot(d, d / D))
         return (kappa if np.isfinite(kappa) else 0.0), 1

@@ -106,6 +106,16 @@ def _kernels():
     return _lbfgs_kernels
 
 
+def dot(a, b) -> float:
+    """The fixed-order dot product (:func:`granular.kernels.fixed.dot`: the same bits on every CPU)."""
+    return _kernels().dot(a, b)
+
+
+def norm(a) -> float:
+    """``sqrt(dot(a, a))`` (:func:`granular.kernels.fixed.norm`)."""
+    return _kernels().norm(a)
+
+
 def _trial_point(x, d, alpha, ref):
     global _trial
     if _trial is None:
@@ -301,18 +311,18 @@ class LBFGS(Optimizer):
         steepest = mem.count == 0
         if steepest:
             d = -st.gamma * h0(g)
-            dphi0 = float(g @ d)
+            dphi0 = dot(g, d)
         elif P is None:
             d, dphi0 = mem.direction_and_slope(g, D)
         else:
             gamma = st.gamma
             d = mem.direction_with(g, lambda q: gamma * h0(q))
-            dphi0 = float(g @ d)
+            dphi0 = dot(g, d)
         if not (np.isfinite(dphi0) and dphi0 < 0.0):
             mem.reset()
             steepest = True
             d = -st.gamma * h0(g)
-            dphi0 = float(g @ d)
+            dphi0 = dot(g, d)
             if not (np.isfinite(dphi0) and dphi0 < 0.0):
                 return StepOutcome.stop("zero gradient but the problem's check is not satisfied")
         amax = float(problem.max_step(x, d))
@@ -341,7 +351,7 @@ class LBFGS(Optimizer):
         if acc is not last:
             # the problem's check expects the latest evaluation at the accepted point
             fn, gn, _ = point.evaluate(problem, xn)
-            acc = _Trial(acc.alpha, xn, fn, gn, float(gn @ d), True)
+            acc = _Trial(acc.alpha, xn, fn, gn, dot(gn, d), True)
         if P is None:
             gamma = mem.update(x, xn, g, acc.g, D, p.curvature_eps)
             if gamma is not None:
@@ -349,10 +359,10 @@ class LBFGS(Optimizer):
         else:
             s = xn - x
             y = acc.g - g
-            sy = float(s @ y)
-            if sy > p.curvature_eps * np.linalg.norm(s) * np.linalg.norm(y):
+            sy = dot(s, y)
+            if sy > p.curvature_eps * norm(s) * norm(y):
                 mem.push(s, y, sy)
-                st.gamma = sy / float(y @ h0(y))
+                st.gamma = sy / dot(y, h0(y))
         st.since_D += 1
         if st.since_P >= 0:
             st.since_P += 1
@@ -382,7 +392,7 @@ class LBFGS(Optimizer):
                 break  # the step is below the resolution of x
             ft, gt, finite = evaluate(problem, xt)
             nev += 1
-            dphi = float(k._dot(gt, d)) if finite else np.nan   # the compiled step's dot
+            dphi = dot(gt, d) if finite else np.nan   # the fixed-order dot, as the compiled step
             finite = finite and np.isfinite(dphi)
             t = _Trial(alpha, xt, ft, gt, dphi, finite)
             last = t

@@ -19,12 +19,13 @@ curvature, as :meth:`Problem.preconditioner` returns).  ``P⁻¹ v`` costs one
 sparse triangular solve pair with three right-hand sides:
 ``P⁻¹ = (L + diag μ)⁻¹ ⊗ g⁻¹``.
 
-The factorization is SciPy's SuperLU in symmetric mode (minimum degree on
-``Aᵀ + A``, no pivoting: the matrix is strictly diagonally dominant, hence
-SPD); the triangular solves are numba loops over its factors
-(:mod:`granular.kernels.sparse`, several times faster than SuperLU's own at
-these sizes).  Both are serial and deterministic: the same matrix gives the
-same bits for any thread count.
+The factorization is ``L D Lᵀ`` (:func:`granular.kernels.sparse.ldl_factor`, Davis's
+up-looking LDL) in the minimum-degree order of SciPy's SuperLU (symmetric mode, on
+``Aᵀ + A``; the matrix is strictly diagonally dominant, hence SPD); the triangular solves
+are numba loops over the factor (:mod:`granular.kernels.sparse`).  Both are serial and
+their operations are fixed by the matrix alone: the same matrix gives the same bits for any
+thread count and on any CPU (SuperLU's own numeric factors call BLAS, whose kernels round
+differently per CPU type, so only its ordering is used).
 
 References
 ----------
@@ -39,26 +40,44 @@ import numpy as np
 __all__ = ["ContactPreconditioner"]
 
 
-def _lu_solve(*args):
-    from ..kernels.sparse import lu_solve3
+def inv3(a):
+    from ..kernels.fixed import inv3 as _inv3
 
-    return lu_solve3(*args)
+    return _inv3(a)
 
 
-def _factor_arrays(lu) -> tuple:
-    """Strict parts, diagonals and permutations of SuperLU's factors, for
-    :func:`granular.kernels.sparse.lu_solve3`."""
-    from ..kernels.sparse import strict_part
+def mm(a, b):
+    from ..kernels.fixed import mm as _mm
 
-    out = []
-    for F, lower in ((lu.L.tocsc(), True), (lu.U.tocsc(), False)):
-        F.sort_indices()
-        part = strict_part(F.indptr.astype(np.int64), F.indices.astype(np.int64),
-                           np.ascontiguousarray(F.data, dtype=np.float64), lower)
-        if not np.all(np.isfinite(part[3])):
-            raise FloatingPointError("a triangular factor lacks a diagonal entry")
-        out += list(part)
-    return (*out, lu.perm_r.astype(np.int64), lu.perm_c.astype(np.int64))
+    return _mm(a, b)
+
+
+def _ldl(A):
+    """``(l_ptr, l_idx, l_val, d, perm)``: ``P A Pᵀ = L D Lᵀ`` in the minimum-degree order.
+
+    SuperLU (symmetric mode) supplies the ordering only: its column permutation is integer
+    work, the same on every CPU, while its numeric factors come from BLAS kernels that round
+    differently per CPU type.  The factors are :func:`granular.kernels.sparse.ldl_factor`'s."""
+    from scipy.sparse.linalg import splu
+
+    from ..kernels.sparse import ldl_factor
+
+    lu = splu(A, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
+              options=dict(SymmetricMode=True))
+    perm = np.argsort(lu.perm_c).astype(np.int64)   # row k of P A Pᵀ is row perm[k] of A
+    B = A[perm][:, perm].tocsc()
+    B.sort_indices()
+    l_ptr, l_idx, l_val, d, ok = ldl_factor(B.indptr.astype(np.int64), B.indices.astype(np.int64),
+                                            np.ascontiguousarray(B.data, dtype=np.float64))
+    if not ok:
+        raise FloatingPointError("the contact network matrix is not positive definite")
+    return l_ptr, l_idx, l_val, d, perm
+
+
+def _ldl_solve(*args):
+    from ..kernels.sparse import ldl_solve3
+
+    return ldl_solve3(*args)
 
 
 class ContactPreconditioner:
@@ -87,7 +106,6 @@ class ContactPreconditioner:
 
     def __init__(self, n_grains: int, i, j, weight, diagonal, metric, start: int = 0):
         from scipy.sparse import coo_matrix
-        from scipy.sparse.linalg import splu
 
         n = int(n_grains)
         self.n_grains = n
@@ -104,7 +122,7 @@ class ContactPreconditioner:
         row_sum = np.bincount(self.i, self.weight, n) + np.bincount(self.j, self.weight, n)
         if not np.all(self.diagonal > row_sum):
             raise ValueError("the diagonal must exceed each row's edge weights (a positive shift)")
-        self._ginv = np.linalg.inv(self.metric)
+        self._ginv = inv3(self.metric)
         self._ginv = 0.5 * (self._ginv + self._ginv.T)
         rows = np.concatenate([self.i, self.j, np.arange(n)])
         cols = np.concatenate([self.j, self.i, np.arange(n)])
@@ -112,15 +130,13 @@ class ContactPreconditioner:
         A = coo_matrix((vals, (rows, cols)), shape=(n, n)).tocsc()
         A.sum_duplicates()
         self.matrix = A
-        lu = splu(A, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
-                  options=dict(SymmetricMode=True))
-        self._fill = int(lu.L.nnz + lu.U.nnz)
-        self._factors = _factor_arrays(lu)
+        self._factors = _ldl(A)
+        self._fill = int(2 * len(self._factors[1]) + n)
         self.block = slice(self.start, self.start + 3 * n)
 
     @property
     def fill(self) -> int:
-        """Non-zeros of the two triangular factors (the cost of one :meth:`solve`)."""
+        """Non-zeros of ``L``, ``D`` and ``Lᵀ`` (the cost of one :meth:`solve`)."""
         return self._fill
 
     def solve(self, v: np.ndarray, D: np.ndarray) -> np.ndarray:
@@ -128,7 +144,7 @@ class ContactPreconditioner:
         outside the translational block (the problem's latest diagonal preconditioner)."""
         out = D * v
         V = v[self.block].reshape(self.n_grains, 3)
-        X = _lu_solve(*self._factors, np.ascontiguousarray(V)) @ self._ginv
+        X = mm(_ldl_solve(*self._factors, np.ascontiguousarray(V)), self._ginv)
         out[self.block] = X.ravel()
         return out
 
@@ -136,7 +152,7 @@ class ContactPreconditioner:
         """``P v`` (for tests)."""
         out = v / D
         V = v[self.block].reshape(self.n_grains, 3)
-        out[self.block] = (self.matrix @ V @ self.metric).ravel()
+        out[self.block] = mm(np.ascontiguousarray(self.matrix @ V), self.metric).ravel()
         return out
 
     def dense(self, D: np.ndarray) -> np.ndarray:

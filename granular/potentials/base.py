@@ -298,8 +298,9 @@ class BoundPotential(ABC):
         -------
         Evaluation
         """
-        ev = self.evaluate(fractional @ cell.T, orientations, cell, pair_i, pair_j, pair_shift)
-        gradient[...] = -(ev.forces @ cell)
+        from ..kernels.fixed import mm
+        ev = self.evaluate(mm(fractional, cell.T), orientations, cell, pair_i, pair_j, pair_shift)
+        gradient[...] = -mm(np.asarray(ev.forces, dtype=float), cell)
         return ev
 
     def contacts(self, positions, orientations, cell, pair_i, pair_j, pair_shift) -> Contacts:

@@ -99,7 +99,8 @@ class BoundOverlapVolume(BoundPotential):
         pair_j = np.asarray(pair_j, dtype=np.int64)
         pair_shift = np.asarray(pair_shift, dtype=np.float64)
         positions = np.asarray(positions, dtype=np.float64)
-        branch = positions[pair_j] - positions[pair_i] + pair_shift @ np.asarray(cell, dtype=np.float64).T
+        from ..kernels.fixed import mm
+        branch = positions[pair_j] - positions[pair_i] + mm(pair_shift, np.asarray(cell, dtype=np.float64).T)
         vm, fm = vol[mask], force[mask]
         vp = 0.5 * (self.volumes[self.species[pair_i[mask]]] + self.volumes[self.species[pair_j[mask]]])
         fnorm = np.sqrt(np.einsum("ij,ij->i", fm, fm))

@@ -31,6 +31,7 @@ the tolerance (:meth:`granular.loop.Run._balance`).
 """
 from __future__ import annotations
 
+import math
 from dataclasses import replace
 from typing import Literal
 
@@ -55,16 +56,17 @@ def _shear(deviatoric, component, value):
 def strain_path(stage_results, component="xy"):
     """Strain ``ε_ab`` and volumetric strain of every stage after the first, from the cells."""
     a, b = _COMPONENTS[component]
+    from ..kernels.fixed import det3, inv3, mm   # one rounding order on every CPU
     h0 = np.array(stage_results[0]["cell"], dtype=float)
-    h0inv = np.linalg.inv(h0)
-    V0 = abs(np.linalg.det(h0))
+    h0inv = inv3(h0)
+    V0 = abs(det3(h0))
     eps, vol = [], []
     for r in stage_results[1:]:
         h = np.array(r["cell"], dtype=float)
-        g = h.T @ h
-        e = 0.5 * (h0inv.T @ g @ h0inv - np.eye(3))
+        g = mm(h.T, h)
+        e = 0.5 * (mm(mm(h0inv.T, g), h0inv) - np.eye(3))
         eps.append(e[a, b])
-        vol.append(abs(np.linalg.det(h)) / V0 - 1.0)
+        vol.append(abs(det3(h)) / V0 - 1.0)
     return np.array(eps), np.array(vol)
 
 
@@ -91,10 +93,12 @@ def rearrangement(previous, current) -> dict:
     """
     ds = current.fractional - previous.fractional
     ds -= np.rint(ds)
-    u = ds @ current.cell.T
+    from ..kernels.fixed import det3, mm
+    cell = np.asarray(current.cell, dtype=float)
+    u = mm(np.asarray(ds, dtype=float), cell.T)
     u -= u.mean(axis=0)
     n = len(u)
-    length = (abs(np.linalg.det(current.cell)) / n) ** (1.0 / 3.0)
+    length = (abs(det3(cell)) / n) ** (1.0 / 3.0)
     d = np.sqrt(np.einsum("ij,ij->i", u, u)) / length
     rot = 0.0
     q0, q1 = previous.orientations, current.orientations
@@ -394,9 +398,9 @@ class OscillatoryShear(Protocol):
         n = int(round(p.periods * p.steps_per_period))
         for k in range(1, n + 1):
             t = k / p.steps_per_period
-            dtau = p.amplitude * pressure * np.sin(2 * np.pi * t)
+            dtau = p.amplitude * pressure * math.sin(2 * math.pi * t)   # libm: the same on every CPU
             out.append(Stage(f"t{k}", pressure, _shear(deviatoric, p.component, dtau), p.shear_cell))
-        self._dtau = [0.0] + [p.amplitude * pressure * np.sin(2 * np.pi * k / p.steps_per_period)
+        self._dtau = [0.0] + [p.amplitude * pressure * math.sin(2 * math.pi * k / p.steps_per_period)
                               for k in range(1, n + 1)]
         return out
 

@@ -162,6 +162,7 @@ def _hull_faces(points: np.ndarray, rel_tol: float) -> tuple[np.ndarray, list[np
     # 1. Group hull triangles into faces: flood fill over adjacent triangles
     #    whose vertices lie within ``tol`` of the seed's plane, largest
     #    triangles seeding first (degenerate slivers join a face they touch).
+    from ..kernels.fixed import dot, mv   # one rounding order on every CPU
     label = np.full(len(simplices), -1)
     neighbors = hull.neighbors
     n_faces = 0
@@ -173,7 +174,7 @@ def _hull_faces(points: np.ndarray, rel_tol: float) -> tuple[np.ndarray, list[np
         stack = [int(t)]
         while stack:
             for w in neighbors[stack.pop()]:
-                if label[w] < 0 and normals[w] @ n > 0.0 and np.abs(tri[w] @ n - d).max() <= tol:
+                if label[w] < 0 and dot(normals[w], n) > 0.0 and np.abs(mv(tri[w], n) - d).max() <= tol:
                     label[w] = n_faces
                     stack.append(int(w))
         n_faces += 1
@@ -376,15 +377,16 @@ class ConvexPolyhedron(Shape):
         if target_volume is not None:
             volume = float(target_volume)
 
+        from ..kernels.fixed import mv, norm   # BLAS's dot and gemv round per CPU type
         normals, offsets, areas = [], [], []
         for f in faces:
-            x = verts[f]
+            x = np.ascontiguousarray(verts[f], dtype=float)
             newell = 0.5 * np.cross(x, np.roll(x, -1, axis=0)).sum(axis=0)   # area vector
-            area = float(np.linalg.norm(newell))
+            area = float(norm(newell))
             n = newell / area
             normals.append(n)
             areas.append(area)
-            offsets.append(float((x @ n).mean()))
+            offsets.append(float(mv(x, n).mean()))
         edges = {(min(int(f[i]), int(f[i - 1])), max(int(f[i]), int(f[i - 1]))) for f in faces for i in range(len(f))}
 
         self._vertices = _readonly(verts)
