@@ -185,3 +185,17 @@ def test_a_run_is_the_same_bits_whichever_blas_kernels_openblas_picks():
     for ct, r in runs.items():
         for name in _SCENES:
             assert r[name] == first[name], (ct, name)
+
+
+def test_fixed_functions_refuse_wrong_shapes_and_non_finite_entries():
+    with pytest.raises(ValueError, match="mm"):
+        fixed.mm(np.ones((2, 2)), np.ones((2, 2)))
+    with pytest.raises(ValueError, match="mv"):
+        fixed.mv(np.ones((4, 3)), np.ones(2))
+    with pytest.raises(ValueError, match="dot"):
+        fixed.dot(np.ones(3), np.ones(4))
+    # any non-finite entry, in either triangle, gives NaN eigenvalues (not a rotation of NaNs)
+    for idx in [(0, 2), (2, 0), (1, 1)]:
+        S = np.eye(3)
+        S[idx] = np.inf
+        assert np.all(np.isnan(fixed.eigh3(S)[0]))

@@ -179,6 +179,19 @@ def test_validating_a_sphere_spec_imports_nothing_heavy():
     assert not any(loaded[m] for m in ("numba", "h5py", "trimesh", "fcl")), loaded
 
 
+def test_validating_a_polyhedron_spec_imports_nothing_heavy():
+    """Building a polyhedron's geometry (hull, faces, offsets) is NumPy and SciPy only: its
+    fixed-order dot products are written out, not numba kernels."""
+    loaded = _modules_after("""
+        import granular
+        spec = granular.RunSpec.from_data({"seed": 1, "grains": [{"shape": {"kind": "cube", "volume": 1.0},
+                                           "count": 8}], "potential": {"kind": "overlap-volume"},
+                                           "stress": {"pressure": 1e-3}})
+        assert spec.shapes[0].volume == 1.0
+    """)
+    assert not any(loaded[m] for m in ("numba", "h5py", "trimesh", "fcl")), loaded
+
+
 def test_validating_a_brute_force_sphere_spec_imports_nothing_heavy():
     """Narrows the bug above to the cell-list module: with another broad phase the
     spec validates without numba, h5py, trimesh or fcl."""

@@ -31,6 +31,8 @@ from .lattice import fma
 @jit
 def dot(a, b):
     """``Σ_k a_k b_k`` of two 1-d float64 arrays of equal length, in a fixed order."""
+    if a.shape[0] != b.shape[0]:
+        raise ValueError("dot: the two vectors differ in length")
     n = a.shape[0]
     s0 = s1 = s2 = s3 = s4 = s5 = s6 = s7 = 0.0
     m = n - n % 8
@@ -57,6 +59,8 @@ def norm(a):
 @jit
 def mm(A, B):
     """``A @ B`` for float64 ``A`` (n, 3) and ``B`` (3, m): the FMA chain per entry."""
+    if A.shape[1] != 3 or B.shape[0] != 3:
+        raise ValueError("mm: A must be (n, 3) and B (3, m)")
     n = A.shape[0]
     m = B.shape[1]
     C = np.empty((n, m))
@@ -72,6 +76,8 @@ def mm(A, B):
 @jit
 def mv(A, x):
     """``A @ x`` for float64 ``A`` (n, 3) and ``x`` (3,): the FMA chain per entry."""
+    if A.shape[1] != 3 or x.shape[0] != 3:
+        raise ValueError("mv: A must be (n, 3) and x (3,)")
     n = A.shape[0]
     out = np.empty(n)
     for i in range(n):
@@ -130,6 +136,9 @@ def _rotate(a, i, j, k, l, s, tau):
 def eigh3(g):
     """Eigenvalues (ascending) and eigenvectors (columns) of a symmetric 3×3 float64 matrix.
 
+    Reads the upper triangle (LAPACK's ``eigh`` reads the lower one: the two agree for the
+    exactly symmetric matrices every caller passes).
+
     Cyclic Jacobi rotations (the ``jacobi`` of Numerical Recipes, ch. 11.1) on the upper
     triangle until the off-diagonal part is exactly zero or negligible against the diagonal;
     at most 50 sweeps (3×3 matrices need 4–6).  Non-finite input gives NaN eigenvalues."""
@@ -142,8 +151,9 @@ def eigh3(g):
     b = np.empty(3)
     z = np.zeros(3)
     for i in range(3):
-        if not np.isfinite(a[i, 0] + a[i, 1] + a[i, 2]):
-            return np.full(3, np.nan), np.eye(3)
+        for j in range(3):
+            if not np.isfinite(a[i, j]):
+                return np.full(3, np.nan), np.eye(3)
         d[i] = a[i, i]
         b[i] = a[i, i]
     for sweep in range(50):

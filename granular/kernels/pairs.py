@@ -33,6 +33,7 @@ from __future__ import annotations
 import numpy as np
 
 from .._numba import jit, prange
+from .lattice import fma
 
 
 @jit(inline=True)
@@ -398,7 +399,12 @@ def radial_contacts(law, params, positions, diameters, cell, pair_i, pair_j, pai
     for k in range(m):
         i = pair_i[k]
         j = pair_j[k]
-        d = positions[j] - positions[i] + cell @ pair_shift[k]
+        # h n as the FMA chain (numba's ``@`` is BLAS's dgemv, whose rounding depends on the CPU)
+        d = np.empty(3)
+        for a in range(3):
+            d[a] = positions[j, a] - positions[i, a] + fma(cell[a, 2], pair_shift[k, 2],
+                                                           fma(cell[a, 1], pair_shift[k, 1],
+                                                               cell[a, 0] * pair_shift[k, 0]))
         sig = 0.5 * (diameters[i] + diameters[j])
         r = np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
         if r >= sig:

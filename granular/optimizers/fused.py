@@ -108,3 +108,110 @@ class SphereStep:
             mem.advance()
             st.gamma = float(gamma)
         return StepOutcome.moved(xn, float(H), grad.copy())
+
+
+_poly_kernels = None
+
+
+def _kp():
+    global _poly_kernels
+    if _poly_kernels is None:
+        from ..kernels import fused_poly
+        _poly_kernels = fused_poly
+    return _poly_kernels
+
+
+class PolyhedronStep:
+    """The compiled step for polyhedra (:func:`granular.kernels.fused_poly.poly_lbfgs_step`):
+    the overlap-volume potential in a variable cell without deviatoric stress, the diagonal
+    preconditioner refreshed every iteration, the pair loop serial or parallel as the Python
+    path would run it.  Use :meth:`build` to learn whether it applies."""
+
+    def __init__(self, problem, params) -> None:
+        self.problem = problem
+        self.params = params
+        p = problem
+        pot = p.potential
+        self.tables = tuple(pot.tables)
+        self.volumes = np.ascontiguousarray(pot.volumes, dtype=np.float64)
+        self.sp_radius = np.ascontiguousarray(pot.radii, dtype=np.float64)
+        self.species = np.ascontiguousarray(pot.species, dtype=np.int64)
+        self.modulus = float(pot.potential.params.modulus)
+        self.oriented = np.ascontiguousarray(p.oriented_index, dtype=np.int64)
+        self.radii = np.ascontiguousarray(p.radii, dtype=np.float64)
+        self.k0 = float(p._stiffness)
+        # the same Python floats as EnthalpyProblem.preconditioner and max_step
+        self.static = p.n * p._stiffness * (2.0 * p._mean_radius) ** 2 / 5.0
+        self.disp_num = p.limits.displacement * p._min_radius
+        self.rotation_limit = float(p.limits.rotation)
+        self.strain_limit = float(p.limits.strain)
+        self._shift_of = None     # (pair list, its shifts as float64)
+
+    @classmethod
+    def build(cls, problem, params) -> "PolyhedronStep | None":
+        """The compiled step where it applies to ``problem`` and these L-BFGS ``params``, else ``None``."""
+        if os.environ.get("GRANULAR_FUSED", "1") == "0":
+            return None
+        from ..cells.metric import VariableCell
+        from ..enthalpy import EnthalpyProblem
+        from ..potentials.overlap_volume import BoundOverlapVolume
+
+        if not (type(problem) is EnthalpyProblem and type(problem.potential) is BoundOverlapVolume
+                and type(problem.cell) is VariableCell and problem.n >= 2 and problem.n_rot > 0
+                and not problem._deviatoric_load and problem.q_full is not None):
+            return None
+        if not (params.precondition == "diagonal" and params.precondition_every == 1):
+            return None
+        return cls(problem, params)
+
+    def _shift(self, pl):
+        if self._shift_of is None or self._shift_of[0] is not pl:
+            self._shift_of = (pl, np.ascontiguousarray(pl.shift, dtype=np.float64))
+        return self._shift_of[1]
+
+    def step(self, point: Point, st) -> StepOutcome | None:
+        """One iteration from ``point``, or ``None`` (nothing changed: run the Python step)."""
+        from .._numba import active_threads
+        from ..kernels.clip import PARALLEL_MIN_PAIRS
+
+        p, prm, mem = self.problem, self.params, st.mem
+        last = p._last
+        verlet = p.verlet
+        if (mem.count == 0 or last is None or last["xref"] is not point.x or verlet.pairs is None
+                or verlet._s0 is None or verlet._s0.shape[0] != p.n):
+            return None
+        ev = last["ev"]
+        pl = verlet.pairs
+        pot = p.potential
+        # BoundOverlapVolume._run: the thread pool only where there is work to share
+        parallel = active_threads() > 1 and len(pl.i) >= PARALLEL_MIN_PAIRS
+        res, status = pot._buffers(len(pl.i)) if parallel else (np.empty((0, 1)), np.empty(0, np.int8))
+        out = _kp().poly_lbfgs_step(
+            point.x, point.value, point.gradient, p.n, self.oriented, p.q_full, p.q_ref, self.radii,
+            p.cell._hr, *self.tables, self.volumes, self.sp_radius, self.species, self.modulus,
+            np.ascontiguousarray(pl.i, dtype=np.int64), np.ascontiguousarray(pl.j, dtype=np.int64),
+            self._shift(pl), verlet._s0, verlet._h0inv, verlet.reach, verlet.margin, p.pressure, p.T,
+            parallel, res, status, ev.grain_stiffness, ev.n_contacts, float(ev.bulk_stiffness or 0.0),
+            last["g"], last["ginv"], last["h"], last["hinv"], self.k0, self.static, self.disp_num,
+            self.rotation_limit, self.strain_limit, mem.S, mem.Y, mem.rho, mem.head, mem.count,
+            st.alpha_scale, prm.c1, prm.c2, prm.value_noise_ulps, prm.max_linesearch, prm.expand,
+            prm.curvature_eps)
+        status_, nev, repeats, D, xn, stored, gamma, e, fmax, tmax, stress = out
+        if status_ != 0:
+            return None
+        (_, H, grad, energy, nc, fsum, bulk, forces, torques, virial, stiffness, Dm, g, h, hinv, ginv,
+         V) = e
+        V = float(V)
+        ev = Evaluation(float(energy), forces, torques, virial, int(nc), float(fsum), stiffness, float(bulk))
+        p.evaluations += nev - repeats   # a repeated point is the problem's cached evaluation
+        p.remember(xn, float(H), grad, ev, Dm, g, h, hinv, ginv, V,
+                   core=p.residuals_from(ev, V, float(fmax), float(tmax), float(stress)))
+        point.evaluations += nev
+        st.D = D
+        st.since_D = 1
+        st.failures = 0
+        st.alpha_scale = 1.0
+        if stored:
+            mem.advance()
+            st.gamma = float(gamma)
+        return StepOutcome.moved(xn, float(H), grad.copy())

@@ -240,13 +240,14 @@ class LBFGS(Optimizer):
                 getattr(problem, "contact_preconditioner", None)):
             raise ValueError("precondition='contacts' needs a problem with a contact network "
                              f"(contact_preconditioner); {type(problem).__name__} has none")
-        from .fused import SphereStep
+        from .fused import PolyhedronStep, SphereStep
 
         # the compiled step is this class's step and line search; a subclass that changes
         # either keeps the Python path
         own = type(self).step is LBFGS.step and type(self)._line_search is LBFGS._line_search
         return _State(_Memory(self.params.memory, point.x.size),
-                      fused=SphereStep.build(problem, self.params) if own else None)
+                      fused=(SphereStep.build(problem, self.params)
+                             or PolyhedronStep.build(problem, self.params)) if own else None)
 
     def restore(self, problem: Problem, point: Point, snapshot: dict) -> _State:
         p = self.params
@@ -291,7 +292,8 @@ class LBFGS(Optimizer):
 
     def step(self, problem: Problem, point: Point, st: _State) -> StepOutcome:
         if st.fused is not None:
-            # the same iteration as one compiled call (harmonic spheres, variable cell), or None
+            # the same iteration as one compiled call (harmonic spheres or polyhedra, variable
+            # cell), or None
             outcome = st.fused.step(point, st)
             if outcome is not None:
                 return outcome

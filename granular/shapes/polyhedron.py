@@ -9,6 +9,7 @@ Writing a new shape is a matter of returning raw vertices; the base class does
 the rest (hull, faces, centring, scaling, mass properties)::
 
     import numpy as np
+
     from granular.shapes.polyhedron import ConvexPolyhedron
 
     class TriangularPrism(ConvexPolyhedron):
@@ -29,6 +30,7 @@ volume unless that model declares a ``volume`` field (whose value is then used;
 """
 from __future__ import annotations
 
+import math
 from typing import Any, ClassVar
 
 import numpy as np
@@ -38,6 +40,17 @@ from .._plugin import Parameters
 from .base import Shape
 
 __all__ = ["ConvexPolyhedron", "PolyhedronParams", "SolidParams", "mass_properties"]
+
+
+def _dot3(a, b) -> float:
+    """``a · b`` of two 3-vectors as three products and two sums in this order (BLAS's dot
+    rounds differently per CPU type; shapes must be the same bits everywhere)."""
+    return float(a[0] * b[0] + a[1] * b[1] + a[2] * b[2])
+
+
+def _rows_dot3(x, n):
+    """``x @ n`` for ``x`` (k, 3), elementwise in a fixed order (not BLAS's gemv)."""
+    return x[:, 0] * n[0] + x[:, 1] * n[1] + x[:, 2] * n[2]
 
 
 class PolyhedronParams(Parameters):
@@ -162,7 +175,6 @@ def _hull_faces(points: np.ndarray, rel_tol: float) -> tuple[np.ndarray, list[np
     # 1. Group hull triangles into faces: flood fill over adjacent triangles
     #    whose vertices lie within ``tol`` of the seed's plane, largest
     #    triangles seeding first (degenerate slivers join a face they touch).
-    from ..kernels.fixed import dot, mv   # one rounding order on every CPU
     label = np.full(len(simplices), -1)
     neighbors = hull.neighbors
     n_faces = 0
@@ -174,7 +186,7 @@ def _hull_faces(points: np.ndarray, rel_tol: float) -> tuple[np.ndarray, list[np
         stack = [int(t)]
         while stack:
             for w in neighbors[stack.pop()]:
-                if label[w] < 0 and dot(normals[w], n) > 0.0 and np.abs(mv(tri[w], n) - d).max() <= tol:
+                if label[w] < 0 and _dot3(normals[w], n) > 0.0 and np.abs(_rows_dot3(tri[w], n) - d).max() <= tol:
                     label[w] = n_faces
                     stack.append(int(w))
         n_faces += 1
@@ -377,16 +389,15 @@ class ConvexPolyhedron(Shape):
         if target_volume is not None:
             volume = float(target_volume)
 
-        from ..kernels.fixed import mv, norm   # BLAS's dot and gemv round per CPU type
         normals, offsets, areas = [], [], []
         for f in faces:
-            x = np.ascontiguousarray(verts[f], dtype=float)
+            x = np.asarray(verts[f], dtype=float)
             newell = 0.5 * np.cross(x, np.roll(x, -1, axis=0)).sum(axis=0)   # area vector
-            area = float(norm(newell))
+            area = math.sqrt(_dot3(newell, newell))
             n = newell / area
             normals.append(n)
             areas.append(area)
-            offsets.append(float(mv(x, n).mean()))
+            offsets.append(float(_rows_dot3(x, n).mean()))
         edges = {(min(int(f[i]), int(f[i - 1])), max(int(f[i]), int(f[i - 1]))) for f in faces for i in range(len(f))}
 
         self._vertices = _readonly(verts)

@@ -1,0 +1,191 @@
+"""The compiled L-BFGS iteration of polyhedra in a variable cell is the Python one, bit for bit.
+
+Whole runs with the compiled step on and off (one thread: the serial pair loop; two threads
+with the parallel loop forced on a small scene), step by step from the same state (memory, γ,
+D, the problem's cached evaluation with its forces and torques, the residuals, both evaluation
+counters), a handed-back step changing nothing, and the cases where it must not be built.
+"""
+from __future__ import annotations
+
+import numba
+import numpy as np
+import pytest
+
+import granular
+from granular._numba import threads
+from granular.optimizers import fused
+from granular.spec import RunSpec
+
+from test_fused_step import _restore, _saved
+
+_STEP = fused.PolyhedronStep.step
+
+
+def _tetrahedra(n=24, seed=2, pressure=1e-4, **changes):
+    spec = {"seed": seed, "grains": [{"shape": {"kind": "tetrahedron", "volume": 1.0}, "count": n}],
+            "potential": {"kind": "overlap-volume", "modulus": 1.0}, "cell": {"kind": "variable"},
+            "stress": {"pressure": pressure}, "initial": {"kind": "random", "density": 0.001},
+            "convergence": {"force": 1e-8, "stress": 1e-8, "max_iterations": 8000}}
+    spec.update(changes)
+    return spec
+
+
+def _run(monkeypatch, enabled: bool, spec: dict):
+    counts = {"taken": 0, "handed_back": 0}
+
+    def counting(self, point, st):
+        out = _STEP(self, point, st)
+        counts["taken" if out is not None else "handed_back"] += 1
+        return out
+
+    monkeypatch.setenv("GRANULAR_FUSED", "1" if enabled else "0")
+    monkeypatch.setattr(fused.PolyhedronStep, "step", counting)
+    return granular.run(RunSpec.model_validate(spec)), counts
+
+
+def _same_run(on, off):
+    assert on.summary["iterations"] == off.summary["iterations"]
+    assert on.summary["evaluations"] == off.summary["evaluations"]
+    assert on.summary["converged"] == off.summary["converged"]
+    assert on.summary["message"] == off.summary["message"]
+    for name in ("fractional", "cell", "orientations"):
+        assert getattr(on.state, name).tobytes() == getattr(off.state, name).tobytes(), name
+    assert on.summary["enthalpy"] == off.summary["enthalpy"]
+
+
+@pytest.mark.parametrize("seed, shape", [(2, "tetrahedron"), (3, "cube")])   # the cubes stop at the limit
+def test_compiled_polyhedron_step_is_the_python_step(monkeypatch, seed, shape):
+    spec = _tetrahedra(seed=seed, grains=[{"shape": {"kind": shape, "volume": 1.0}, "count": 24}])
+    with threads(1):
+        off, c_off = _run(monkeypatch, False, spec)
+        on, c_on = _run(monkeypatch, True, spec)
+    assert c_off == {"taken": 0, "handed_back": 0}                     # never built when off
+    assert c_on["taken"] > 0.8 * on.summary["iterations"], c_on
+    assert c_on["handed_back"] > 0, c_on
+    assert on.summary["iterations"] > 1000
+    _same_run(on, off)
+
+
+@pytest.mark.skipif(numba.config.NUMBA_NUM_THREADS < 2, reason="numba's pool has one thread here")
+def test_compiled_polyhedron_step_with_the_parallel_pair_loop(monkeypatch):
+    from granular.kernels import clip
+
+    monkeypatch.setattr(clip, "PARALLEL_MIN_PAIRS", 1)   # the parallel loop even for a small scene
+    spec = _tetrahedra(n=30, seed=4)
+    with threads(2):
+        off, _ = _run(monkeypatch, False, spec)
+        on, c_on = _run(monkeypatch, True, spec)
+    assert c_on["taken"] > 0.8 * on.summary["iterations"], c_on
+    assert on.summary["converged"]
+    _same_run(on, off)
+    with threads(1):
+        serial, _ = _run(monkeypatch, True, spec)
+    _same_run(serial, on)                                               # any thread count
+
+
+def _stepper(optimizer: dict, n=24, seed=5):
+    from granular import registry
+    from granular.optimizers.base import Point, evaluate
+
+    spec = RunSpec.model_validate(_tetrahedra(n=n, seed=seed))
+    sim = granular.Simulation(spec)
+    problem = sim.problem(sim.initial_state(), spec.stress.pressure, None, None)
+    opt = registry.create("optimizers", optimizer)
+    x = problem.x0.copy()
+    f, g, _ = evaluate(problem, x)
+    point = Point(x, f, g, 0, 1)
+    st = opt.start(problem, point)
+    assert isinstance(st.fused, fused.PolyhedronStep)
+    return problem, opt, point, st
+
+
+def _after(problem, point, st, out):
+    last = problem._last
+    arrays = {f"last.{k}": np.asarray(v).tobytes() for k, v in last.items()
+              if k not in ("ev", "xref", "core")}
+    ev = last["ev"]
+    arrays.update({f"ev.{k}": np.asarray(getattr(ev, k)).tobytes() for k in
+                   ("energy", "forces", "torques", "virial", "n_contacts", "contact_force_sum",
+                    "grain_stiffness", "bulk_stiffness")})
+    return dict(x=out.x.tobytes(), value=out.value, gradient=out.gradient.tobytes(),
+                S=st.mem.S.tobytes(), Y=st.mem.Y.tobytes(), rho=st.mem.rho.tobytes(), head=st.mem.head,
+                count=st.mem.count, gamma=st.gamma, D=st.D.tobytes(), alpha_scale=st.alpha_scale,
+                evaluations=problem.evaluations, point_evaluations=point.evaluations,
+                residuals=problem.check(out.x).residuals, **arrays)
+
+
+@pytest.mark.parametrize("c2", [0.9, 0.1])
+def test_each_compiled_polyhedron_step_is_the_python_step(c2):
+    problem, opt, point, st = _stepper({"kind": "lbfgs", "c2": c2})
+    fused_step = st.fused
+    compared = longer = 0
+    with threads(1):
+        for _ in range(300):
+            s = _saved(problem, point, st)
+            out_c = fused_step.step(point, st)
+            if out_c is not None:
+                got = _after(problem, point, st, out_c)
+                trials = point.evaluations - s["point_evaluations"]
+                _restore(problem, point, st, s)
+                st.fused = None
+                out_p = opt.step(problem, point, st)
+                st.fused = fused_step
+                assert _after(problem, point, st, out_p) == got
+                compared += 1
+                longer += trials >= 3
+            else:
+                out_p = opt.step(problem, point, st)
+            if out_p.x is None:
+                continue
+            point.x, point.value, point.gradient = out_p.x, out_p.value, out_p.gradient
+            point.iteration += 1
+    assert compared > 200
+    if c2 == 0.1:
+        assert longer > 0
+
+
+def test_a_handed_back_polyhedron_step_changes_nothing():
+    problem, opt, point, st = _stepper({"kind": "lbfgs", "c2": 0.1, "max_linesearch": 2})
+    handed_back = 0
+    with threads(1):
+        for _ in range(300):
+            s = _saved(problem, point, st)
+            out = st.fused.step(point, st)
+            if out is None:
+                now = _saved(problem, point, st)
+                assert now["last"] is s["last"]
+                for key, value in s.items():
+                    if isinstance(value, np.ndarray):
+                        assert now[key].tobytes() == value.tobytes(), key
+                    elif key != "last":
+                        assert now[key] == value, key
+                handed_back += point.iteration > 0 and st.mem.count > 0
+                out = opt.step(problem, point, st)
+            if out.x is None:
+                continue
+            point.x, point.value, point.gradient = out.x, out.value, out.gradient
+            point.iteration += 1
+    assert handed_back > 0
+
+
+def test_compiled_polyhedron_step_applies_only_where_it_is_exact():
+    from granular import registry
+
+    def built(spec_data, optimizer=None):
+        spec = RunSpec.model_validate(spec_data)
+        sim = granular.Simulation(spec)
+        dev = None
+        if spec_data.get("stress", {}).get("deviatoric") is not None:
+            dev = np.asarray(spec_data["stress"]["deviatoric"], dtype=float)
+        problem = sim.problem(sim.initial_state(), spec.stress.pressure, dev, None)
+        opt = registry.create("optimizers", optimizer or {"kind": "lbfgs"})
+        return fused.PolyhedronStep.build(problem, opt.params) is not None
+
+    base = _tetrahedra(n=8, seed=1)
+    assert built(base)
+    assert not built({**base, "cell": {"kind": "fixed-shape"}})
+    assert not built(base, {"kind": "lbfgs", "precondition": "contacts"})
+    assert not built(base, {"kind": "lbfgs", "precondition_every": 2})
+    assert not built(base, {"kind": "lbfgs", "precondition": "none"})
+    assert not built({**base, "stress": {"pressure": 1e-4, "deviatoric": [[0, 1e-6, 0], [1e-6, 0, 0], [0, 0, 0]]}})
+    assert not built({**base, "grains": [{"shape": {"kind": "tetrahedron", "volume": 1.0}, "count": 1}]})
