@@ -26,7 +26,12 @@ import subprocess
 import sys
 import tempfile
 
-CORETYPES = ("", "Sandybridge", "Prescott")
+CORETYPES = ("", "Sandybridge", "Prescott", "glibc-no-fma")
+
+#: glibc's tunable that hides FMA and AVX2 from its function selection (its sin, cos, pow and
+#: exp then take the versions a CPU without FMA gets); "glibc-no-fma" runs the CPU's own BLAS
+#: kernels with it
+NO_FMA_LIBM = "glibc.cpu.hwcaps=-AVX2,-FMA,-FMA4,-AVX"
 
 #: small versions of the project's scenes: bidisperse spheres (compiled step), tetrahedra
 #: (Python step, overlap volume) and tetrahedra with the contact-network preconditioner
@@ -51,6 +56,8 @@ import granular
 spec = granular.RunSpec.from_data(json.loads(sys.argv[1]))
 rng = np.random.default_rng(0)
 v, w = rng.standard_normal((2, 1001))
+import math
+libm = hashlib.sha256(np.array([math.sin(x) for x in rng.uniform(-7, 7, 20000)]).tobytes()).hexdigest()[:12]
 t0 = time.process_time()
 r = granular.run(spec)
 cpu = time.process_time() - t0
@@ -59,14 +66,17 @@ h = hashlib.sha256(np.ascontiguousarray(st.fractional).tobytes() + np.ascontiguo
                    + (b"" if st.orientations is None else np.ascontiguousarray(st.orientations).tobytes()))
 print(json.dumps({"iterations": int(r.summary["iterations"]), "density": float(r.summary["density"]),
                   "cpu_s": round(cpu, 2), "state_hash": h.hexdigest()[:16],
-                  "numpy_dot_bits": np.float64(v @ w).tobytes().hex()}))
+                  "numpy_dot_bits": np.float64(v @ w).tobytes().hex(), "libm_sin": libm}))
 """
 
 
 def run(spec: dict, coretype: str) -> dict:
     env = dict(os.environ, GRANULAR_THREADS="1", OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1")
     env.pop("OPENBLAS_CORETYPE", None)
-    if coretype:
+    env.pop("GLIBC_TUNABLES", None)
+    if coretype == "glibc-no-fma":
+        env["GLIBC_TUNABLES"] = NO_FMA_LIBM
+    elif coretype:
         env["OPENBLAS_CORETYPE"] = coretype
     # from a neutral directory: ``python -c`` puts the working directory first on sys.path,
     # which would shadow a checkout named on PYTHONPATH
@@ -82,7 +92,8 @@ def main(argv=None):
     ap.add_argument("--spec", help="a run spec (JSON) instead of the built-in scenes")
     ap.add_argument("--iterations", type=int, help="cap convergence.max_iterations")
     ap.add_argument("--coretypes", nargs="+", default=list(CORETYPES),
-                    help="OPENBLAS_CORETYPE values ('' = the CPU's own)")
+                    help="OPENBLAS_CORETYPE values ('' = the CPU's own; glibc-no-fma = the CPU's "
+                         "own with glibc's non-FMA sin/cos/pow)")
     args = ap.parse_args(argv)
     if args.spec:
         with open(args.spec) as fh:

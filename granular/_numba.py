@@ -177,3 +177,18 @@ def quiet_thread_wait() -> None:
     import os
 
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+
+def _register_fixed_math():
+    """Make :mod:`granular._fixedmath` (plain Python, used while specs are validated) callable
+    from compiled kernels too (``numba.extending.register_jitable``: the same source, with
+    numba's default options, which keep ``fastmath`` off)."""
+    from numba.extending import register_jitable
+
+    from . import _fixedmath
+
+    for f in _fixedmath.JITABLE:
+        register_jitable(f)
+
+
+_register_fixed_math()

@@ -14,6 +14,7 @@ from typing import Callable
 import numpy as np
 
 from . import registry
+from ._fixedmath import cbrt
 from .enthalpy import EnthalpyProblem, StepLimits, Tolerances
 from .kernels import fixed
 from .results import RunResult
@@ -101,7 +102,7 @@ class Simulation:
         rng = np.random.default_rng(self.spec.seed + (start or 0))
         n = len(self.species)
         vol = float(sum(self.shapes[k].volume for k in self.species))
-        L = (vol / init.density) ** (1.0 / 3.0)
+        L = cbrt(vol / init.density)
         frac = rng.random((n, 3))
         oriented = np.array([s.has_orientation for s in self.shapes])[self.species]
         q = None
@@ -114,7 +115,7 @@ class Simulation:
         if init.cell_strain > 0:  # drawn last: a cubic start draws what it always drew
             e = rng.uniform(-init.cell_strain, init.cell_strain, (3, 3))
             h = np.eye(3) + 0.5 * (e + e.T)
-            h *= L / fixed.det3(h) ** (1.0 / 3.0)
+            h *= L / cbrt(fixed.det3(h))
         return State(h, frac, q, self.species.copy(), list(self.shapes))
 
     def stage_analyses(self, entries) -> list:

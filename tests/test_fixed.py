@@ -9,7 +9,9 @@
   in a fresh process, for spheres (compiled step) and for tetrahedra with the contact-network
   preconditioner (Python step, sparse factorization).  The test first checks that the core
   types do change BLAS's bits here; where they do not (another BLAS, another architecture)
-  it skips, since it could not fail.
+  it skips, since it could not fail;
+* the same with glibc's non-FMA ``sin``/``cos``/``pow`` (``GLIBC_TUNABLES``, as on a CPU without
+  FMA): the trajectory calls none of them (granular._fixedmath).
 """
 from __future__ import annotations
 
@@ -138,7 +140,9 @@ _PROBE = textwrap.dedent("""
     import granular
     rng = np.random.default_rng(0)
     v, w = rng.standard_normal((2, 1001))
-    out = {"blas_dot": np.float64(v @ w).tobytes().hex()}
+    import math
+    libm = np.array([math.sin(x) for x in rng.uniform(-7, 7, 20000)])
+    out = {"blas_dot": np.float64(v @ w).tobytes().hex(), "libm": hashlib.sha1(libm.tobytes()).hexdigest()}
     for name, spec in json.loads(sys.argv[1]).items():
         r = granular.run(granular.RunSpec.from_data(spec))
         st = r.state
@@ -162,8 +166,16 @@ _SCENES = {
 }
 
 
-def _probe(coretype):
+#: glibc's tunable that hides CPU features from its function selection: its sin, cos, pow and
+#: exp then take their non-FMA versions, as on a CPU without FMA and AVX2
+NO_FMA_LIBM = "glibc.cpu.hwcaps=-AVX2,-FMA,-FMA4,-AVX"
+
+
+def _probe(coretype, glibc=None):
     env = dict(os.environ, GRANULAR_THREADS="1")
+    env.pop("GLIBC_TUNABLES", None)
+    if glibc:
+        env["GLIBC_TUNABLES"] = glibc
     if coretype:
         env["OPENBLAS_CORETYPE"] = coretype
     else:
@@ -187,6 +199,16 @@ def test_a_run_is_the_same_bits_whichever_blas_kernels_openblas_picks():
             assert r[name] == first[name], (ct, name)
 
 
+@pytest.mark.skipif(platform.machine().lower() not in ("x86_64", "amd64") or platform.libc_ver()[0] != "glibc",
+                    reason="GLIBC_TUNABLES selects glibc's x86-64 function versions")
+def test_a_run_is_the_same_bits_whichever_libm_versions_glibc_picks():
+    own, no_fma = _probe(""), _probe("", NO_FMA_LIBM)
+    if own["libm"] == no_fma["libm"]:
+        pytest.skip("hiding FMA from glibc does not change its sin here (the test could not fail)")
+    for name in _SCENES:
+        assert no_fma[name] == own[name], name
+
+
 def test_fixed_functions_refuse_wrong_shapes_and_non_finite_entries():
     with pytest.raises(ValueError, match="mm"):
         fixed.mm(np.ones((2, 2)), np.ones((2, 2)))
@@ -199,3 +221,46 @@ def test_fixed_functions_refuse_wrong_shapes_and_non_finite_entries():
         S = np.eye(3)
         S[idx] = np.inf
         assert np.all(np.isnan(fixed.eigh3(S)[0]))
+
+
+def test_fixed_math_is_libm_to_one_ulp_and_its_cube_root_is_correctly_rounded():
+    import math
+    from decimal import Decimal, getcontext
+
+    from granular import _fixedmath as fm
+
+    rng = np.random.default_rng(8)
+    xs = np.concatenate([rng.uniform(-7, 7, 20000), rng.uniform(-1, 1, 5000) * 10.0 ** rng.uniform(-12, 0, 5000),
+                         rng.uniform(-1e5, 1e5, 5000), [0.0, -0.0, math.pi, math.pi / 2, math.pi / 4, 1e-300]])
+    for f, ref in ((fm.sin, math.sin), (fm.cos, math.cos)):
+        got = np.array([f(float(x)) for x in xs])
+        want = np.array([ref(float(x)) for x in xs])
+        assert np.abs(got.view(np.int64) - want.view(np.int64)).max() <= 1
+    assert np.isnan(fm.sin(math.inf)) and np.isnan(fm.cos(math.nan))
+    getcontext().prec = 50
+    for u in np.concatenate([rng.uniform(1, 8, 500), 10.0 ** rng.uniform(-300, 300, 500), [8.0, 27.0, 1e-310]]):
+        exact = float(Decimal(float(u)) ** (Decimal(1) / Decimal(3)))
+        assert fm.cbrt(float(u)) == exact and fm.cbrt(-float(u)) == -exact
+    assert fm.cbrt(0.0) == 0.0 and fm.cbrt(math.inf) == math.inf and math.isnan(fm.cbrt(math.nan))
+
+
+def test_compiled_fixed_math_is_the_python_one():
+    """The kernels call the same functions compiled (register_jitable): the same bits."""
+    from granular import _fixedmath as fm
+    from granular.kernels.rotation import compose_rotvec
+
+    rng = np.random.default_rng(9)
+    u = rng.random((3, 2000))
+    q = fixed.sincos_quaternions(u[0], u[1], u[2])
+    two_pi = 2 * np.pi
+    for k in range(0, 2000, 97):
+        w = [np.sqrt(u[0, k]) * fm.cos(two_pi * u[2, k]), np.sqrt(1 - u[0, k]) * fm.sin(two_pi * u[1, k])]
+        assert q[k, 0] == (w[0] if w[0] >= 0 else -w[0]) and abs(q[k, 1]) == abs(w[1])
+    omega = rng.normal(size=(50, 3))
+    qr = compose_rotvec(omega, np.tile([1.0, 0, 0, 0], (50, 1)))
+    for k in range(50):
+        th = float(np.sqrt(omega[k] @ omega[k]))
+        c = fm.cos(0.5 * th)
+        s = fm.sin(0.5 * th) / th
+        nrm = np.sqrt(c * c + (s * omega[k, 0]) ** 2 + (s * omega[k, 1]) ** 2 + (s * omega[k, 2]) ** 2)
+        assert qr[k, 0] == pytest.approx(c / nrm, rel=0, abs=1e-16)

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .._fixedmath import cos as fcos, sin as fsin
 from .._numba import jit
 from .lattice import fma
 
@@ -217,8 +218,9 @@ def eigvalsh3(g):
 def sincos_quaternions(u1, u2, u3):
     """Shoemake's uniform unit quaternions from three uniform (n,) samples, ``w ≥ 0``.
 
-    ``sin``/``cos`` here are libm's (scalar), not NumPy's SIMD versions, whose AVX-512
-    implementations round differently from the AVX2 and SSE ones."""
+    ``sin``/``cos`` are :mod:`granular._fixedmath`'s, not NumPy's SIMD versions (whose AVX-512
+    implementations round differently from the AVX2 and SSE ones) nor libm's (whose FMA and
+    non-FMA versions differ in about one argument in 1 500)."""
     n = u1.shape[0]
     q = np.empty((n, 4))
     two_pi = 2 * np.pi
@@ -227,10 +229,10 @@ def sincos_quaternions(u1, u2, u3):
         r2 = np.sqrt(u1[k])
         a = two_pi * u2[k]
         c = two_pi * u3[k]
-        q[k, 0] = r2 * np.cos(c)
-        q[k, 1] = r1 * np.sin(a)
-        q[k, 2] = r1 * np.cos(a)
-        q[k, 3] = r2 * np.sin(c)
+        q[k, 0] = r2 * fcos(c)
+        q[k, 1] = r1 * fsin(a)
+        q[k, 2] = r1 * fcos(a)
+        q[k, 3] = r2 * fsin(c)
         if q[k, 0] < 0:
             for j in range(4):
                 q[k, j] = -q[k, j]

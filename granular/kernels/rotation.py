@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .._fixedmath import cos as fcos, sin as fsin   # the same bits on every machine (not libm's)
 from .._numba import jit
 
 
@@ -50,8 +51,8 @@ def compose_rotvec(omega, q_ref):
             c = 1.0 - th * th / 8.0
             s = 0.5 - th * th / 48.0
         else:
-            c = np.cos(0.5 * th)
-            s = np.sin(0.5 * th) / th
+            c = fcos(0.5 * th)
+            s = fsin(0.5 * th) / th
         aw, ax, ay, az = c, s * ox, s * oy, s * oz
         bw, bx, by, bz = q_ref[k, 0], q_ref[k, 1], q_ref[k, 2], q_ref[k, 3]
         w = aw * bw - ax * bx - ay * by - az * bz
@@ -85,8 +86,8 @@ def rotvec_gradient(omega, grad_theta):
             a = 0.5 - th2 / 24.0
             b = 1.0 / 6.0 - th2 / 120.0
         else:
-            a = (1.0 - np.cos(th)) / th2
-            b = (th - np.sin(th)) / (th2 * th)
+            a = (1.0 - fcos(th)) / th2
+            b = (th - fsin(th)) / (th2 * th)
         g0, g1, g2 = grad_theta[k, 0], grad_theta[k, 1], grad_theta[k, 2]
         # J^T g = g - a (ω × g) + b ω × (ω × g)    ([ω]×ᵀ = -[ω]×)
         c0 = w1 * g2 - w2 * g1

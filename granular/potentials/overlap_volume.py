@@ -6,6 +6,7 @@ import threading
 import numpy as np
 from pydantic import Field
 
+from .._fixedmath import cbrt
 from .._plugin import Parameters
 from .base import BoundPotential, Contacts, Evaluation, Polyhedral, Potential
 
@@ -116,7 +117,7 @@ class BoundOverlapVolume(BoundPotential):
         ``V_p`` is the mean species volume.
         """
         vp = float(np.mean(self.volumes))
-        return 0.5 * self.potential.params.modulus * vp ** (1.0 / 3.0)
+        return 0.5 * self.potential.params.modulus * cbrt(vp)
 
 
 class OverlapVolume(Potential):

@@ -38,6 +38,7 @@ from typing import Literal
 import numpy as np
 from pydantic import Field
 
+from .._fixedmath import cbrt, sin as fsin
 from .._plugin import Parameters, PluginField
 from ..results import ProtocolSummary, StageMeasures
 from .base import Protocol, Stage
@@ -98,7 +99,7 @@ def rearrangement(previous, current) -> dict:
     u = mm(np.asarray(ds, dtype=float), cell.T)
     u -= u.mean(axis=0)
     n = len(u)
-    length = (abs(det3(cell)) / n) ** (1.0 / 3.0)
+    length = cbrt(abs(det3(cell)) / n)
     d = np.sqrt(np.einsum("ij,ij->i", u, u)) / length
     rot = 0.0
     q0, q1 = previous.orientations, current.orientations
@@ -398,9 +399,9 @@ class OscillatoryShear(Protocol):
         n = int(round(p.periods * p.steps_per_period))
         for k in range(1, n + 1):
             t = k / p.steps_per_period
-            dtau = p.amplitude * pressure * math.sin(2 * math.pi * t)   # libm: the same on every CPU
+            dtau = p.amplitude * pressure * fsin(2 * math.pi * t)   # not libm's: the same on every CPU
             out.append(Stage(f"t{k}", pressure, _shear(deviatoric, p.component, dtau), p.shear_cell))
-        self._dtau = [0.0] + [p.amplitude * pressure * math.sin(2 * math.pi * k / p.steps_per_period)
+        self._dtau = [0.0] + [p.amplitude * pressure * fsin(2 * math.pi * k / p.steps_per_period)
                               for k in range(1, n + 1)]
         return out
 

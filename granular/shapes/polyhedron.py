@@ -36,6 +36,7 @@ from typing import Any, ClassVar
 import numpy as np
 from pydantic import Field, field_validator
 
+from .._fixedmath import cbrt
 from .._plugin import Parameters
 from .base import Shape
 
@@ -382,7 +383,7 @@ class ConvexPolyhedron(Shape):
         verts, faces = _hull_faces(raw, self.tolerance)
         volume, centroid, _ = mass_properties(verts, faces)
         verts = verts - centroid
-        scale = 1.0 if target_volume is None else (target_volume / volume) ** (1.0 / 3.0)
+        scale = 1.0 if target_volume is None else cbrt(target_volume / volume)
         verts = verts * scale
         volume, c, inertia = mass_properties(verts, faces)
         verts = verts - c                                    # round-off re-centring
