@@ -1,7 +1,7 @@
 """The compiled L-BFGS iteration of polyhedra in a variable cell is the Python one, bit for bit.
 
 Whole runs with the compiled step on and off (one thread: the serial pair loop; two threads
-with the parallel loop forced on a small scene), step by step from the same state (memory, γ,
+with the parallel loop forced on a small scene, which the step leaves to Python), step by step from the same state (memory, γ,
 D, the problem's cached evaluation with its forces and torques, the residuals, both evaluation
 counters), a handed-back step changing nothing, and the cases where it must not be built.
 """
@@ -67,7 +67,11 @@ def test_compiled_polyhedron_step_is_the_python_step(monkeypatch, seed, shape):
 
 
 @pytest.mark.skipif(numba.config.NUMBA_NUM_THREADS < 2, reason="numba's pool has one thread here")
-def test_compiled_polyhedron_step_with_the_parallel_pair_loop(monkeypatch):
+def test_the_parallel_pair_loop_stays_in_python(monkeypatch):
+    """Where the Python path would run the parallel pair loop, every step is handed back (a
+    cached numba function calling a parallel one can crash when loaded from the cache, numba
+    issues #4807 and #8578), and the run is the same bits as without the compiled step and as
+    on one thread."""
     from granular.kernels import clip
 
     monkeypatch.setattr(clip, "PARALLEL_MIN_PAIRS", 1)   # the parallel loop even for a small scene
@@ -75,11 +79,13 @@ def test_compiled_polyhedron_step_with_the_parallel_pair_loop(monkeypatch):
     with threads(2):
         off, _ = _run(monkeypatch, False, spec)
         on, c_on = _run(monkeypatch, True, spec)
-    assert c_on["taken"] > 0.8 * on.summary["iterations"], c_on
+    # taken only while the Verlet list is empty (no pairs: the serial loop, as in Python)
+    assert c_on["taken"] < 0.01 * on.summary["iterations"] < c_on["handed_back"], c_on
     assert on.summary["converged"]
     _same_run(on, off)
     with threads(1):
-        serial, _ = _run(monkeypatch, True, spec)
+        serial, c_serial = _run(monkeypatch, True, spec)
+    assert c_serial["taken"] > 0.8 * serial.summary["iterations"], c_serial
     _same_run(serial, on)                                               # any thread count
 
 

@@ -7,7 +7,8 @@ preconditioner (translations, rotations, cell), the two-loop direction, the disp
 rotation and strain caps, the line search with every evaluation of ``H`` and its gradient, and
 the curvature pair update.  It calls the kernels the Python path calls (``variable_metric``,
 ``geometry``, ``verlet_still_valid``, ``compose_rotvec``, :func:`~granular.kernels.fixed.mm`,
-``overlap_pair_loop`` or its parallel form, ``rotvec_gradient``, ``metric_derivative``,
+``overlap_pair_loop`` (serial: where Python would run the parallel loop, the step is handed
+back), ``rotvec_gradient``, ``metric_derivative``,
 ``variable_gradient``, ``floored_inverse_stiffness``, the caps, ``two_loop``, the pair update)
 and writes the glue between them as the same IEEE operations in the same order, so an
 iteration gives the Python path's bits (``tests/test_fused_step.py``).  It removes the Python
@@ -25,7 +26,7 @@ from .._numba import jit
 from .cell3 import (floored_inverse_stiffness, geometry, max_displacement, max_row_norm,
                     metric_derivative, strain_radius, variable_curvature, variable_direction,
                     variable_gradient, variable_metric, variable_residuals, verlet_still_valid)
-from .clip import overlap_pair_loop, overlap_pair_loop_parallel
+from .clip import overlap_pair_loop
 from .fixed import dot, mm
 from .lbfgs import ACCEPT, UPPER, memory_slots, next_trial, trial_verdict, two_loop, update
 from .rotation import compose_rotvec, rotvec_gradient
@@ -49,7 +50,7 @@ def no_poly_evaluation():
 @jit
 def poly_evaluate(x, n, oriented, q_full, q_ref, hr, voff, verts, foff, normals, offsets, goff, gvmap,
                   gnbr, gflab, sp_volume, sp_radius, species, modulus, pair_i, pair_j, pair_shift, s0,
-                  h0inv, reach, margin, pressure, T, parallel, res_buf, status_buf):
+                  h0inv, reach, margin, pressure, T):
     """``EnthalpyProblem._evaluate`` of polyhedra (overlap volume) in a variable cell without
     deviatoric stress, with the current Verlet list (``ok`` False where it must be rebuilt, the
     cell is degenerate or a clip overflowed).  Returns ``(ok, H, gradient, energy, n_contacts,
@@ -76,14 +77,11 @@ def poly_evaluate(x, n, oriented, q_full, q_ref, hr, voff, verts, foff, normals,
         for c in range(4):
             q[oriented[m], c] = qr[m, c]
     positions = mm(s, h.T)                            # BoundPotential.evaluate_lattice
-    if parallel:
-        out = overlap_pair_loop_parallel(voff, verts, foff, normals, offsets, goff, gvmap, gnbr, gflab,
-                                         sp_volume, sp_radius, species, positions, q, h, pair_i,
-                                         pair_j, pair_shift, modulus, res_buf, status_buf, False)
-    else:
-        out = overlap_pair_loop(voff, verts, foff, normals, offsets, goff, gvmap, gnbr, gflab,
-                                sp_volume, sp_radius, species, positions, q, h, pair_i, pair_j,
-                                pair_shift, modulus, False)
+    # the serial pair loop only: a cached function that calls a parallel one can crash when it
+    # is loaded from numba's cache (numba issues #4807, #8578); the parallel loop stays in Python
+    out = overlap_pair_loop(voff, verts, foff, normals, offsets, goff, gvmap, gnbr, gflab,
+                            sp_volume, sp_radius, species, positions, q, h, pair_i, pair_j,
+                            pair_shift, modulus, False)
     e, forces, torques, virial, nc, fsum, _, _, nover, stiffness, bulk = out
     if nover != 0:
         return no_poly_evaluation()
@@ -145,8 +143,7 @@ def poly_preconditioner(n, oriented, radii, stiffness, n_contacts, bulk_x, g, gi
 @jit
 def poly_lbfgs_step(x, f0, g0, n, oriented, q_full, q_ref, radii, hr, voff, verts, foff, normals, offsets,
                     goff, gvmap, gnbr, gflab, sp_volume, sp_radius, species, modulus, pair_i, pair_j,
-                    pair_shift, s0, h0inv, reach, margin, pressure, T, parallel, res_buf, status_buf,
-                    stiffness_x, n_contacts_x, bulk_x, g_x, ginv_x, h_x, hinv_x, k0, static, disp_num,
+                    pair_shift, s0, h0inv, reach, margin, pressure, T, stiffness_x, n_contacts_x, bulk_x, g_x, ginv_x, h_x, hinv_x, k0, static, disp_num,
                     rotation_limit, strain_limit, S, Y, rho, head, count, alpha_scale, c1, c2,
                     value_noise_ulps, max_linesearch, expand, curvature_eps):
     """One L-BFGS iteration (see the module docstring); the pair update writes slot ``head``.
@@ -206,8 +203,7 @@ def poly_lbfgs_step(x, f0, g0, n, oriented, q_full, q_ref, radii, hr, voff, vert
             break
         ev = poly_evaluate(xt, n, oriented, q_full, q_ref, hr, voff, verts, foff, normals, offsets, goff,
                            gvmap, gnbr, gflab, sp_volume, sp_radius, species, modulus, pair_i, pair_j,
-                           pair_shift, s0, h0inv, reach, margin, pressure, T, parallel, res_buf,
-                           status_buf)
+                           pair_shift, s0, h0inv, reach, margin, pressure, T)
         ok_eval, ft, gt = ev[0], ev[1], ev[2]
         if not ok_eval:
             return FALLBACK, 0, 0, D, x, False, 0.0, no_poly_evaluation(), 0.0, 0.0, 0.0

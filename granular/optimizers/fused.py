@@ -124,8 +124,9 @@ def _kp():
 class PolyhedronStep:
     """The compiled step for polyhedra (:func:`granular.kernels.fused_poly.poly_lbfgs_step`):
     the overlap-volume potential in a variable cell without deviatoric stress, the diagonal
-    preconditioner refreshed every iteration, the pair loop serial or parallel as the Python
-    path would run it.  Use :meth:`build` to learn whether it applies."""
+    preconditioner refreshed every iteration, where the pair loop runs serially (one thread, or
+    fewer pairs than the parallel loop needs; otherwise each step is handed back).  Use
+    :meth:`build` to learn whether it applies."""
 
     def __init__(self, problem, params) -> None:
         self.problem = problem
@@ -182,16 +183,16 @@ class PolyhedronStep:
             return None
         ev = last["ev"]
         pl = verlet.pairs
-        pot = p.potential
-        # BoundOverlapVolume._run: the thread pool only where there is work to share
-        parallel = active_threads() > 1 and len(pl.i) >= PARALLEL_MIN_PAIRS
-        res, status = pot._buffers(len(pl.i)) if parallel else (np.empty((0, 1)), np.empty(0, np.int8))
+        # BoundOverlapVolume._run would run the parallel loop: that stays in Python (a cached
+        # function calling a parallel one can crash when loaded from numba's cache)
+        if active_threads() > 1 and len(pl.i) >= PARALLEL_MIN_PAIRS:
+            return None
         out = _kp().poly_lbfgs_step(
             point.x, point.value, point.gradient, p.n, self.oriented, p.q_full, p.q_ref, self.radii,
             p.cell._hr, *self.tables, self.volumes, self.sp_radius, self.species, self.modulus,
             np.ascontiguousarray(pl.i, dtype=np.int64), np.ascontiguousarray(pl.j, dtype=np.int64),
             self._shift(pl), verlet._s0, verlet._h0inv, verlet.reach, verlet.margin, p.pressure, p.T,
-            parallel, res, status, ev.grain_stiffness, ev.n_contacts, float(ev.bulk_stiffness or 0.0),
+            ev.grain_stiffness, ev.n_contacts, float(ev.bulk_stiffness or 0.0),
             last["g"], last["ginv"], last["h"], last["hinv"], self.k0, self.static, self.disp_num,
             self.rotation_limit, self.strain_limit, mem.S, mem.Y, mem.rho, mem.head, mem.count,
             st.alpha_scale, prm.c1, prm.c2, prm.value_noise_ulps, prm.max_linesearch, prm.expand,
