@@ -75,12 +75,11 @@ def metric_derivative_internal(h: np.ndarray, virial: np.ndarray) -> np.ndarray:
     Solves the Sylvester equation ``h X + X h = sym(-h⁻¹ Wᵀ)`` in the eigenbasis
     of the symmetric ``h``.  Exact also when ``W`` is not symmetric.
     """
+    h = np.ascontiguousarray(h, dtype=float)
     lam, Q = fx.eigh3(h)
-    M = -fx.solve3(h, virial.T)
-    G = 0.5 * (M + M.T)
-    Gp = fx.mm(fx.mm(Q.T, G), Q)
-    Xp = Gp / (lam[:, None] + lam[None, :])
-    return fx.mm(fx.mm(Q, Xp), Q.T)
+    z = np.zeros((3, 3))
+    # the kernel every evaluation calls, without the pressure and deviatoric terms
+    return metric_derivative(lam, Q, fx.inv3(h), np.ascontiguousarray(virial, dtype=float), 0.0, 0.0, z, z)
 
 
 class EnthalpyProblem:

@@ -48,7 +48,8 @@ def test_dot_is_the_documented_order_and_agrees_with_blas(n):
     got = fixed.dot(a, b)
     assert np.float64(got).tobytes() == np.float64(_python_dot(a, b)).tobytes()
     assert abs(got - a @ b) <= 4 * n * np.finfo(float).eps * float(np.abs(a) @ np.abs(b)) + 1e-300
-    assert fixed.norm(a) == np.sqrt(fixed.dot(a, a))
+    from granular.optimizers.base import norm
+    assert norm(a) == np.sqrt(fixed.dot(a, a))
     # strided views (rows and columns of a matrix) give the same numbers
     M = np.stack([a, b], axis=1)
     assert fixed.dot(M[:, 0], M[:, 1]) == got
@@ -65,8 +66,6 @@ def test_products_inverse_and_determinant_agree_with_numpy():
         cond = np.linalg.cond(B)
         np.testing.assert_allclose(fixed.inv3(B) @ B, np.eye(3), atol=1e-14 * cond)
         assert fixed.det3(B) == pytest.approx(np.linalg.det(B), rel=1e-12 * cond)
-        X = rng.standard_normal((3, 4))
-        np.testing.assert_allclose(B @ fixed.solve3(B, X), X, atol=1e-13 * cond * np.abs(X).max())
     # a unimodular integer matrix has an exactly integer inverse
     M = np.array([[1.0, 2.0, 0.0], [0.0, 1.0, -3.0], [0.0, 0.0, 1.0]]) @ np.array([[1.0, 0, 0], [4.0, 1, 0], [-1.0, 2, 1]])
     Minv = fixed.inv3(M)
@@ -251,7 +250,9 @@ def test_compiled_fixed_math_is_the_python_one():
 
     rng = np.random.default_rng(9)
     u = rng.random((3, 2000))
-    q = fixed.sincos_quaternions(u[0], u[1], u[2])
+    from granular.kernels.rotation import sincos_quaternions
+
+    q = sincos_quaternions(u[0], u[1], u[2])
     two_pi = 2 * np.pi
     for k in range(0, 2000, 97):
         w = [np.sqrt(u[0, k]) * fm.cos(two_pi * u[2, k]), np.sqrt(1 - u[0, k]) * fm.sin(two_pi * u[1, k])]
@@ -259,8 +260,14 @@ def test_compiled_fixed_math_is_the_python_one():
     omega = rng.normal(size=(50, 3))
     qr = compose_rotvec(omega, np.tile([1.0, 0, 0, 0], (50, 1)))
     for k in range(50):
-        th = float(np.sqrt(omega[k] @ omega[k]))
+        ox, oy, oz = (float(v) for v in omega[k])
+        th = float(np.sqrt(ox * ox + oy * oy + oz * oz))
         c = fm.cos(0.5 * th)
         s = fm.sin(0.5 * th) / th
-        nrm = np.sqrt(c * c + (s * omega[k, 0]) ** 2 + (s * omega[k, 1]) ** 2 + (s * omega[k, 2]) ** 2)
-        assert qr[k, 0] == pytest.approx(c / nrm, rel=0, abs=1e-16)
+        # exp(ω) ⊗ identity with the kernel's operations, in Python floats: the same bits
+        w = c * 1.0 - (s * ox) * 0.0 - (s * oy) * 0.0 - (s * oz) * 0.0
+        x = c * 0.0 + (s * ox) * 1.0 + (s * oy) * 0.0 - (s * oz) * 0.0
+        y = c * 0.0 - (s * ox) * 0.0 + (s * oy) * 1.0 + (s * oz) * 0.0
+        z = c * 0.0 + (s * ox) * 0.0 - (s * oy) * 0.0 + (s * oz) * 1.0
+        nrm = float(np.sqrt(w * w + x * x + y * y + z * z))
+        assert qr[k].tolist() == [w / nrm, x / nrm, y / nrm, z / nrm]

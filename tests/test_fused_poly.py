@@ -16,7 +16,7 @@ from granular._numba import threads
 from granular.optimizers import fused
 from granular.spec import RunSpec
 
-from test_fused_step import _restore, _saved
+from test_fused_step import _after, compare_compiled_steps, count_handed_back
 
 _STEP = fused.PolyhedronStep.step
 
@@ -105,46 +105,11 @@ def _stepper(optimizer: dict, n=24, seed=5):
     return problem, opt, point, st
 
 
-def _after(problem, point, st, out):
-    last = problem._last
-    arrays = {f"last.{k}": np.asarray(v).tobytes() for k, v in last.items()
-              if k not in ("ev", "xref", "core")}
-    ev = last["ev"]
-    arrays.update({f"ev.{k}": np.asarray(getattr(ev, k)).tobytes() for k in
-                   ("energy", "forces", "torques", "virial", "n_contacts", "contact_force_sum",
-                    "grain_stiffness", "bulk_stiffness")})
-    return dict(x=out.x.tobytes(), value=out.value, gradient=out.gradient.tobytes(),
-                S=st.mem.S.tobytes(), Y=st.mem.Y.tobytes(), rho=st.mem.rho.tobytes(), head=st.mem.head,
-                count=st.mem.count, gamma=st.gamma, D=st.D.tobytes(), alpha_scale=st.alpha_scale,
-                evaluations=problem.evaluations, point_evaluations=point.evaluations,
-                residuals=problem.check(out.x).residuals, **arrays)
-
-
 @pytest.mark.parametrize("c2", [0.9, 0.1])
 def test_each_compiled_polyhedron_step_is_the_python_step(c2):
     problem, opt, point, st = _stepper({"kind": "lbfgs", "c2": c2})
-    fused_step = st.fused
-    compared = longer = 0
     with threads(1):
-        for _ in range(300):
-            s = _saved(problem, point, st)
-            out_c = fused_step.step(point, st)
-            if out_c is not None:
-                got = _after(problem, point, st, out_c)
-                trials = point.evaluations - s["point_evaluations"]
-                _restore(problem, point, st, s)
-                st.fused = None
-                out_p = opt.step(problem, point, st)
-                st.fused = fused_step
-                assert _after(problem, point, st, out_p) == got
-                compared += 1
-                longer += trials >= 3
-            else:
-                out_p = opt.step(problem, point, st)
-            if out_p.x is None:
-                continue
-            point.x, point.value, point.gradient = out_p.x, out_p.value, out_p.gradient
-            point.iteration += 1
+        compared, longer = compare_compiled_steps(problem, opt, point, st, _after)
     assert compared > 200
     if c2 == 0.1:
         assert longer > 0
@@ -152,26 +117,8 @@ def test_each_compiled_polyhedron_step_is_the_python_step(c2):
 
 def test_a_handed_back_polyhedron_step_changes_nothing():
     problem, opt, point, st = _stepper({"kind": "lbfgs", "c2": 0.1, "max_linesearch": 2})
-    handed_back = 0
     with threads(1):
-        for _ in range(300):
-            s = _saved(problem, point, st)
-            out = st.fused.step(point, st)
-            if out is None:
-                now = _saved(problem, point, st)
-                assert now["last"] is s["last"]
-                for key, value in s.items():
-                    if isinstance(value, np.ndarray):
-                        assert now[key].tobytes() == value.tobytes(), key
-                    elif key != "last":
-                        assert now[key] == value, key
-                handed_back += point.iteration > 0 and st.mem.count > 0
-                out = opt.step(problem, point, st)
-            if out.x is None:
-                continue
-            point.x, point.value, point.gradient = out.x, out.value, out.gradient
-            point.iteration += 1
-    assert handed_back > 0
+        assert count_handed_back(problem, opt, point, st) > 0
 
 
 def test_compiled_polyhedron_step_applies_only_where_it_is_exact():

@@ -105,8 +105,8 @@ def _after(problem, point, st, out):
               if k not in ("ev", "xref", "core")}
     ev = last["ev"]
     arrays.update({f"ev.{k}": np.asarray(getattr(ev, k)).tobytes() for k in
-                   ("energy", "forces", "virial", "n_contacts", "contact_force_sum", "grain_stiffness",
-                    "bulk_stiffness")})
+                   ("energy", "forces", "torques", "virial", "n_contacts", "contact_force_sum",
+                    "grain_stiffness", "bulk_stiffness") if getattr(ev, k) is not None})
     return dict(x=out.x.tobytes(), value=out.value, gradient=out.gradient.tobytes(),
                 S=st.mem.S.tobytes(), Y=st.mem.Y.tobytes(), rho=st.mem.rho.tobytes(), head=st.mem.head,
                 count=st.mem.count, gamma=st.gamma, D=st.D.tobytes(), alpha_scale=st.alpha_scale,
@@ -114,25 +114,24 @@ def _after(problem, point, st, out):
                 residuals=problem.check(out.x).residuals, **arrays)
 
 
-@pytest.mark.parametrize("c2", [0.9, 0.1])
-def test_each_compiled_step_is_the_python_step(c2):
-    """Step by step from the same state: memory, γ, D, the problem's cached evaluation, the
-    convergence residuals and both evaluation counters, in bytes; c2 = 0.1 makes the line
-    search bracket (secant, quadratic and bisection trials)."""
-    problem, opt, point, st = _stepper({"kind": "lbfgs", "c2": c2})
+def compare_compiled_steps(problem, opt, point, st, after, steps=300):
+    """Run ``steps`` iterations; wherever the compiled step takes one, redo it from the saved
+    state with the Python step and assert that ``after`` (the state it leaves, in bytes) is the
+    same.  Returns ``(compared, longer)``: steps compared, and those whose line search took three
+    or more trials."""
     fused_step = st.fused
     compared = longer = 0
-    for _ in range(300):
+    for _ in range(steps):
         s = _saved(problem, point, st)
         out_c = fused_step.step(point, st)
         if out_c is not None:
-            got = _after(problem, point, st, out_c)
+            got = after(problem, point, st, out_c)
             trials = point.evaluations - s["point_evaluations"]
             _restore(problem, point, st, s)
             st.fused = None
             out_p = opt.step(problem, point, st)
             st.fused = fused_step
-            assert _after(problem, point, st, out_p) == got
+            assert after(problem, point, st, out_p) == got
             compared += 1
             longer += trials >= 3
         else:
@@ -141,15 +140,14 @@ def test_each_compiled_step_is_the_python_step(c2):
             continue
         point.x, point.value, point.gradient = out_p.x, out_p.value, out_p.gradient
         point.iteration += 1
-    assert compared > 200
-    if c2 == 0.1:
-        assert longer > 0   # the bracketing branches were compared too
+    return compared, longer
 
 
-def test_a_handed_back_step_changes_nothing():
-    problem, opt, point, st = _stepper({"kind": "lbfgs", "c2": 0.1, "max_linesearch": 2})
+def count_handed_back(problem, opt, point, st, steps=300):
+    """Run ``steps`` iterations; assert that every step the compiled path hands back left the
+    state untouched (bit for bit); return how many were handed back after the first."""
     handed_back = 0
-    for _ in range(300):
+    for _ in range(steps):
         s = _saved(problem, point, st)
         out = st.fused.step(point, st)
         if out is None:
@@ -167,7 +165,24 @@ def test_a_handed_back_step_changes_nothing():
             continue
         point.x, point.value, point.gradient = out.x, out.value, out.gradient
         point.iteration += 1
-    assert handed_back > 0
+    return handed_back
+
+
+@pytest.mark.parametrize("c2", [0.9, 0.1])
+def test_each_compiled_step_is_the_python_step(c2):
+    """Step by step from the same state: memory, γ, D, the problem's cached evaluation, the
+    convergence residuals and both evaluation counters, in bytes; c2 = 0.1 makes the line
+    search bracket (secant, quadratic and bisection trials)."""
+    problem, opt, point, st = _stepper({"kind": "lbfgs", "c2": c2})
+    compared, longer = compare_compiled_steps(problem, opt, point, st, _after)
+    assert compared > 200
+    if c2 == 0.1:
+        assert longer > 0   # the bracketing branches were compared too
+
+
+def test_a_handed_back_step_changes_nothing():
+    problem, opt, point, st = _stepper({"kind": "lbfgs", "c2": 0.1, "max_linesearch": 2})
+    assert count_handed_back(problem, opt, point, st) > 0
 
 
 def test_compiled_step_gating_more_cases(monkeypatch):

@@ -4,8 +4,7 @@ from __future__ import annotations
 import numpy as np
 
 from .._numba import jit
-from .fixed import eigh3, eigvalsh3
-from .lattice import fma
+from .fixed import eigh3, eigvalsh3, mm as mm3   # mm3: ``A @ B``, each entry the FMA chain
 
 
 @jit
@@ -134,16 +133,6 @@ def spectral_radius_sym(a):
 # (:mod:`granular.kernels.lattice`), every elementwise step the same IEEE operation in
 # the same order, so the results are NumPy's bits (checked in tests/test_fused.py)
 # --------------------------------------------------------------------------------------
-@jit(inline=True)
-def mm3(A, B):
-    """``A @ B`` for 3×3 matrices, each entry ``fma(a₂b₂, fma(a₁b₁, a₀b₀))``."""
-    C = np.empty((3, 3))
-    for a in range(3):
-        for b in range(3):
-            C[a, b] = fma(A[a, 2], B[2, b], fma(A[a, 1], B[1, b], A[a, 0] * B[0, b]))
-    return C
-
-
 @jit(inline=True)
 def _sym6(x, diag):
     """``diag·I + 2x`` (``x`` the six strain variables ``xx, yy, zz, yz, xz, xy``) as

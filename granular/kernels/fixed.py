@@ -11,12 +11,12 @@ fixed by the source: numba compiles with ``fastmath`` off, so LLVM may vectorize
 reorders a sum or fuses a product into an FMA unless :func:`~granular.kernels.lattice.fma`
 asks for it (and ``llvm.fma`` is exactly rounded on every CPU, in hardware or in libm).
 
-* :func:`dot`, :func:`norm`: eight partial sums by index modulo 8, combined as a fixed
+* :func:`dot`: eight partial sums by index modulo 8, combined as a fixed
   binary tree (as fast as BLAS at the optimizer's sizes).
 * :func:`mm`: ``A @ B`` for an inner dimension of 3, each entry the FMA chain
   ``fma(a₂b₂, fma(a₁b₁, a₀b₀))`` that OpenBLAS's FMA kernels compute (so the bits of
   before are kept on those CPUs).
-* :func:`inv3`, :func:`det3`, :func:`solve3`: the adjugate over the cofactor expansion.
+* :func:`inv3`, :func:`det3`: the adjugate over the cofactor expansion.
 * :func:`eigh3`, :func:`eigvalsh3`: cyclic Jacobi for a symmetric 3×3 matrix (eigenvalues
   ascending, eigenvectors as columns; high relative accuracy).
 """
@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from .._fixedmath import cos as fcos, sin as fsin
 from .._numba import jit
 from .lattice import fma
 
@@ -49,12 +48,6 @@ def dot(a, b):
     for k in range(m, n):
         s0 += a[k] * b[k]
     return ((s0 + s1) + (s2 + s3)) + ((s4 + s5) + (s6 + s7))
-
-
-@jit
-def norm(a):
-    """``sqrt(dot(a, a))``: the Euclidean norm of a 1-d float64 array."""
-    return np.sqrt(dot(a, a))
 
 
 @jit
@@ -117,12 +110,6 @@ def inv3(a):
         for j in range(3):
             out[i, j] *= r
     return out
-
-
-@jit
-def solve3(a, b):
-    """``a⁻¹ b`` for a 3×3 ``a`` and a (3, m) ``b`` (as ``np.linalg.solve``)."""
-    return mm(inv3(a), b)
 
 
 @jit
@@ -212,28 +199,3 @@ def eigh3(g):
 def eigvalsh3(g):
     """The eigenvalues (ascending) of a symmetric 3×3 float64 matrix (:func:`eigh3`)."""
     return eigh3(g)[0]
-
-
-@jit
-def sincos_quaternions(u1, u2, u3):
-    """Shoemake's uniform unit quaternions from three uniform (n,) samples, ``w ≥ 0``.
-
-    ``sin``/``cos`` are :mod:`granular._fixedmath`'s, not NumPy's SIMD versions (whose AVX-512
-    implementations round differently from the AVX2 and SSE ones) nor libm's (whose FMA and
-    non-FMA versions differ in about one argument in 1 500)."""
-    n = u1.shape[0]
-    q = np.empty((n, 4))
-    two_pi = 2 * np.pi
-    for k in range(n):
-        r1 = np.sqrt(1 - u1[k])
-        r2 = np.sqrt(u1[k])
-        a = two_pi * u2[k]
-        c = two_pi * u3[k]
-        q[k, 0] = r2 * fcos(c)
-        q[k, 1] = r1 * fsin(a)
-        q[k, 2] = r1 * fcos(a)
-        q[k, 3] = r2 * fsin(c)
-        if q[k, 0] < 0:
-            for j in range(4):
-                q[k, j] = -q[k, j]
-    return q

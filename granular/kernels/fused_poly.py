@@ -6,7 +6,7 @@ overlap-volume potential, a variable cell and no deviatoric stress, as one numba
 preconditioner (translations, rotations, cell), the two-loop direction, the displacement,
 rotation and strain caps, the line search with every evaluation of ``H`` and its gradient, and
 the curvature pair update.  It calls the kernels the Python path calls (``variable_metric``,
-``geometry``, ``verlet_still_valid``, ``compose_rotvec``, :func:`~granular.kernels.fixed.mm`,
+``geometry``, ``verlet_still_valid``, ``compose_rotvec``, ``to_cartesian``, ``lattice_gradient``,
 ``overlap_pair_loop`` (serial: where Python would run the parallel loop, the step is handed
 back), ``rotvec_gradient``, ``metric_derivative``,
 ``variable_gradient``, ``floored_inverse_stiffness``, the caps, ``two_loop``, the pair update)
@@ -27,7 +27,8 @@ from .cell3 import (floored_inverse_stiffness, geometry, max_displacement, max_r
                     metric_derivative, strain_radius, variable_curvature, variable_direction,
                     variable_gradient, variable_metric, variable_residuals, verlet_still_valid)
 from .clip import overlap_pair_loop
-from .fixed import dot, mm
+from .fixed import dot
+from .lattice import lattice_gradient, to_cartesian
 from .lbfgs import ACCEPT, UPPER, memory_slots, next_trial, trial_verdict, two_loop, update
 from .rotation import compose_rotvec, rotvec_gradient
 from .vector import all_finite, all_positive_finite, same_vector, trial_point
@@ -76,7 +77,8 @@ def poly_evaluate(x, n, oriented, q_full, q_ref, hr, voff, verts, foff, normals,
     for m in range(nr):
         for c in range(4):
             q[oriented[m], c] = qr[m, c]
-    positions = mm(s, h.T)                            # BoundPotential.evaluate_lattice
+    positions = np.empty((n, 3))                      # BoundPotential.evaluate_lattice: r = s hᵀ
+    to_cartesian(s, h, positions)
     # the serial pair loop only: a cached function that calls a parallel one can crash when it
     # is loaded from numba's cache (numba issues #4807, #8578); the parallel loop stays in Python
     out = overlap_pair_loop(voff, verts, foff, normals, offsets, goff, gvmap, gnbr, gflab,
@@ -86,10 +88,7 @@ def poly_evaluate(x, n, oriented, q_full, q_ref, hr, voff, verts, foff, normals,
     if nover != 0:
         return no_poly_evaluation()
     grad = np.empty(n3 + r3 + 6)
-    fh = mm(forces, h)
-    for i in range(n):
-        for a in range(3):
-            grad[3 * i + a] = -fh[i, a]
+    lattice_gradient(forces, h, grad[:n3].reshape((n, 3)))   # −F h
     tq = np.empty((nr, 3))
     for m in range(nr):
         for a in range(3):

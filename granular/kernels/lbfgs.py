@@ -4,8 +4,7 @@ from __future__ import annotations
 import numpy as np
 
 from .._numba import jit
-from .fixed import dot, norm  # noqa: F401  (dot and norm for the Python step)
-from .fixed import dot as _dot
+from .fixed import dot
 
 
 @jit
@@ -21,7 +20,7 @@ def two_loop_first(S, Y, rho, slots, g):
     a = np.empty(m)
     for k in range(m - 1, -1, -1):
         j = slots[k]
-        a[k] = rho[j] * _dot(S[j], q)
+        a[k] = rho[j] * dot(S[j], q)
         ak = a[k]
         Yj = Y[j]
         for i in range(n):
@@ -36,7 +35,7 @@ def two_loop_second(S, Y, rho, slots, r, a):
     m = slots.shape[0]
     for k in range(m):
         j = slots[k]
-        b = rho[j] * _dot(Y[j], r)
+        b = rho[j] * dot(Y[j], r)
         c = a[k] - b
         Sj = S[j]
         for i in range(n):
@@ -81,7 +80,7 @@ def direction(S, Y, rho, head, count, g, D):
     """``(d, gᵀd)``: the direction ``d = -H g`` of :func:`two_loop` over the ``count``
     pairs stored before slot ``head``, and its slope (``np.dot``, as ``g @ d``)."""
     d = two_loop(S, Y, rho, memory_slots(head, count, S.shape[0]), g, D)
-    return d, _dot(g, d)
+    return d, dot(g, d)
 
 
 @jit
@@ -99,8 +98,8 @@ def update(x, xn, g, gn, D, S, Y, rho, head, curvature_eps):
     for i in range(n):
         s[i] = xn[i] - x[i]
         y[i] = gn[i] - g[i]
-    sy = _dot(s, y)
-    if not sy > curvature_eps * np.sqrt(_dot(s, s)) * np.sqrt(_dot(y, y)):
+    sy = dot(s, y)
+    if not sy > curvature_eps * np.sqrt(dot(s, s)) * np.sqrt(dot(y, y)):
         return False, 0.0
     Sh = S[head]
     Yh = Y[head]
@@ -110,7 +109,7 @@ def update(x, xn, g, gn, D, S, Y, rho, head, curvature_eps):
         Yh[i] = y[i]
         t[i] = D[i] * y[i]
     rho[head] = 1.0 / sy
-    return True, sy / _dot(y, t)
+    return True, sy / dot(y, t)
 
 
 #: :func:`trial_verdict`: accept the trial, make it the bracket's upper end, or its lower end

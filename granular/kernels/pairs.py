@@ -37,6 +37,12 @@ from .lattice import fma
 
 
 @jit(inline=True)
+def _row_dot(cell, a, shift, k):
+    """``(h n_k)_a`` as the FMA chain ``fma(h_a2 n_2, fma(h_a1 n_1, h_a0 n_0))``."""
+    return fma(cell[a, 2], shift[k, 2], fma(cell[a, 1], shift[k, 1], cell[a, 0] * shift[k, 0]))
+
+
+@jit(inline=True)
 def add_pair(forces, virial, i, j, fx, fy, fz, dx, dy, dz):
     """Add one pair's force and virial.
 
@@ -400,19 +406,21 @@ def radial_contacts(law, params, positions, diameters, cell, pair_i, pair_j, pai
         i = pair_i[k]
         j = pair_j[k]
         # h n as the FMA chain (numba's ``@`` is BLAS's dgemv, whose rounding depends on the CPU)
-        d = np.empty(3)
-        for a in range(3):
-            d[a] = positions[j, a] - positions[i, a] + fma(cell[a, 2], pair_shift[k, 2],
-                                                           fma(cell[a, 1], pair_shift[k, 1],
-                                                               cell[a, 0] * pair_shift[k, 0]))
+        dx = positions[j, 0] - positions[i, 0] + _row_dot(cell, 0, pair_shift, k)
+        dy = positions[j, 1] - positions[i, 1] + _row_dot(cell, 1, pair_shift, k)
+        dz = positions[j, 2] - positions[i, 2] + _row_dot(cell, 2, pair_shift, k)
         sig = 0.5 * (diameters[i] + diameters[j])
-        r = np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+        r = np.sqrt(dx * dx + dy * dy + dz * dz)
         if r >= sig:
             continue
         mask[k] = True
         _, fmag, _ = law(r, sig, params)
         if r > 0.0:
-            force[k] = fmag * d / r
-        branch[k] = d
+            force[k, 0] = fmag * dx / r
+            force[k, 1] = fmag * dy / r
+            force[k, 2] = fmag * dz / r
+        branch[k, 0] = dx
+        branch[k, 1] = dy
+        branch[k, 2] = dz
         depth[k] = sig - r
     return mask, force, branch, depth

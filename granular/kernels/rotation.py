@@ -113,8 +113,32 @@ def quat_to_matrix_np(q: np.ndarray) -> np.ndarray:
     return R.reshape(q.shape[:-1] + (3, 3))
 
 
+@jit
+def sincos_quaternions(u1, u2, u3):
+    """Shoemake's uniform unit quaternions from three uniform (n,) samples, ``w ≥ 0``.
+
+    ``sin``/``cos`` are :mod:`granular._fixedmath`'s, not NumPy's SIMD versions (whose AVX-512
+    implementations round differently from the AVX2 and SSE ones) nor libm's (whose FMA and
+    non-FMA versions differ in about one argument in 1 500)."""
+    n = u1.shape[0]
+    q = np.empty((n, 4))
+    two_pi = 2 * np.pi
+    for k in range(n):
+        r1 = np.sqrt(1 - u1[k])
+        r2 = np.sqrt(u1[k])
+        a = two_pi * u2[k]
+        c = two_pi * u3[k]
+        q[k, 0] = r2 * fcos(c)
+        q[k, 1] = r1 * fsin(a)
+        q[k, 2] = r1 * fcos(a)
+        q[k, 3] = r2 * fsin(c)
+        if q[k, 0] < 0:
+            for j in range(4):
+                q[k, j] = -q[k, j]
+    return q
+
+
 def random_quaternions(rng: np.random.Generator, n: int) -> np.ndarray:
     """Uniformly distributed unit quaternions (Shoemake), shape (n, 4), w ≥ 0."""
-    from .fixed import sincos_quaternions   # libm's sin/cos: the same bits on every CPU
     u1, u2, u3 = rng.random((3, n))
     return sincos_quaternions(u1, u2, u3)

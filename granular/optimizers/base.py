@@ -234,6 +234,24 @@ def _all_finite(a: np.ndarray) -> bool:
     return bool(_vector().all_finite(a))
 
 
+_fixed_kernels = None  # granular.kernels.fixed, imported on first use
+
+
+def dot(a: np.ndarray, b: np.ndarray) -> float:
+    """``a · b`` of two flat vectors in a fixed order (:func:`granular.kernels.fixed.dot`: the
+    same bits on every CPU, where NumPy's ``@`` is BLAS's per-CPU kernel)."""
+    global _fixed_kernels
+    if _fixed_kernels is None:
+        from ..kernels import fixed
+        _fixed_kernels = fixed
+    return _fixed_kernels.dot(a, b)
+
+
+def norm(a: np.ndarray) -> float:
+    """``sqrt(dot(a, a))``."""
+    return float(np.sqrt(dot(a, a)))
+
+
 def preconditioner(problem: Problem, x: np.ndarray, use: bool) -> np.ndarray:
     """``problem.preconditioner(x)`` checked finite and positive, shape ``(n,)``; ones if not ``use``."""
     if not use:

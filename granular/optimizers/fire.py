@@ -14,15 +14,8 @@ from dataclasses import dataclass
 import numpy as np
 from pydantic import Field, model_validator
 
-from .base import (Optimizer, OptimizerParams, Point, Problem, StepOutcome, evaluate,
+from .base import (Optimizer, OptimizerParams, Point, Problem, StepOutcome, dot, evaluate,
                    preconditioner)
-
-
-def dot(a, b) -> float:
-    """The fixed-order dot product (:func:`granular.kernels.fixed.dot`; numba, imported on first use)."""
-    from ..kernels.fixed import dot as _dot
-
-    return _dot(a, b)
 
 
 class FIREParams(OptimizerParams):

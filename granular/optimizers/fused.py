@@ -33,6 +33,33 @@ def _k():
     return _kernels
 
 
+def _ready(problem, point: Point, st) -> bool:
+    """Whether the problem's cached evaluation and Verlet list are the ones a compiled step
+    continues from (memory not empty, the latest evaluation at ``point.x``, a current list)."""
+    last, verlet = problem._last, problem.verlet
+    return not (st.mem.count == 0 or last is None or last["xref"] is not point.x or verlet.pairs is None
+                or verlet._s0 is None or verlet._s0.shape[0] != problem.n)
+
+
+def _commit(problem, point: Point, st, nev, repeats, D, xn, stored, gamma, H, grad, ev, Dm, g, h,
+            hinv, ginv, V, fmax, tmax, stress) -> StepOutcome:
+    """A compiled step's result, booked as the Python step books it: the evaluation counters,
+    the problem's cached evaluation with its residuals, the optimizer's state and memory."""
+    V = float(V)
+    problem.evaluations += nev - repeats   # a repeated point is the problem's cached evaluation
+    problem.remember(xn, float(H), grad, ev, Dm, g, h, hinv, ginv, V,
+                     core=problem.residuals_from(ev, V, float(fmax), tmax, float(stress)))
+    point.evaluations += nev
+    st.D = D
+    st.since_D = 1
+    st.failures = 0
+    st.alpha_scale = 1.0
+    if stored:
+        st.mem.advance()
+        st.gamma = float(gamma)
+    return StepOutcome.moved(xn, float(H), grad.copy())
+
+
 class SphereStep:
     """The compiled step for one problem, or use :meth:`build` to learn that there is none."""
 
@@ -74,13 +101,9 @@ class SphereStep:
         from ..kernels import pairs
 
         p, prm, mem = self.problem, self.params, st.mem
-        if pairs.PARALLEL_MIN_PAIRS is not None:
+        if pairs.PARALLEL_MIN_PAIRS is not None or not _ready(p, point, st):
             return None
-        last = p._last
-        verlet = p.verlet
-        if (mem.count == 0 or last is None or last["xref"] is not point.x or verlet.pairs is None
-                or verlet._s0 is None or verlet._s0.shape[0] != p.n):
-            return None
+        last, verlet = p._last, p.verlet
         ev = last["ev"]
         pl = verlet.pairs
         out = _k().sphere_lbfgs_step(
@@ -94,20 +117,9 @@ class SphereStep:
         if status != 0:
             return None
         (_, H, grad, energy, nc, fsum, bulk, forces, virial, stiffness, Dm, g, h, hinv, ginv, V) = e
-        V = float(V)
         ev = Evaluation(float(energy), forces, None, virial, int(nc), float(fsum), stiffness, float(bulk))
-        p.evaluations += nev - repeats   # a repeated point is the problem's cached evaluation
-        p.remember(xn, float(H), grad, ev, Dm, g, h, hinv, ginv, V,
-                   core=p.residuals_from(ev, V, float(fmax), None, float(stress)))
-        point.evaluations += nev
-        st.D = D
-        st.since_D = 1
-        st.failures = 0
-        st.alpha_scale = 1.0
-        if stored:
-            mem.advance()
-            st.gamma = float(gamma)
-        return StepOutcome.moved(xn, float(H), grad.copy())
+        return _commit(p, point, st, nev, repeats, D, xn, stored, gamma, H, grad, ev, Dm, g, h, hinv,
+                       ginv, V, fmax, None, stress)
 
 
 _poly_kernels = None
@@ -176,11 +188,9 @@ class PolyhedronStep:
         from ..kernels.clip import PARALLEL_MIN_PAIRS
 
         p, prm, mem = self.problem, self.params, st.mem
-        last = p._last
-        verlet = p.verlet
-        if (mem.count == 0 or last is None or last["xref"] is not point.x or verlet.pairs is None
-                or verlet._s0 is None or verlet._s0.shape[0] != p.n):
+        if not _ready(p, point, st):
             return None
+        last, verlet = p._last, p.verlet
         ev = last["ev"]
         pl = verlet.pairs
         # BoundOverlapVolume._run would run the parallel loop: that stays in Python (a cached
@@ -202,17 +212,6 @@ class PolyhedronStep:
             return None
         (_, H, grad, energy, nc, fsum, bulk, forces, torques, virial, stiffness, Dm, g, h, hinv, ginv,
          V) = e
-        V = float(V)
         ev = Evaluation(float(energy), forces, torques, virial, int(nc), float(fsum), stiffness, float(bulk))
-        p.evaluations += nev - repeats   # a repeated point is the problem's cached evaluation
-        p.remember(xn, float(H), grad, ev, Dm, g, h, hinv, ginv, V,
-                   core=p.residuals_from(ev, V, float(fmax), float(tmax), float(stress)))
-        point.evaluations += nev
-        st.D = D
-        st.since_D = 1
-        st.failures = 0
-        st.alpha_scale = 1.0
-        if stored:
-            mem.advance()
-            st.gamma = float(gamma)
-        return StepOutcome.moved(xn, float(H), grad.copy())
+        return _commit(p, point, st, nev, repeats, D, xn, stored, gamma, H, grad, ev, Dm, g, h, hinv,
+                       ginv, V, fmax, float(tmax), stress)

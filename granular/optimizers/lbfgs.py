@@ -35,7 +35,7 @@ from typing import Any, Literal
 import numpy as np
 from pydantic import Field, field_validator, model_validator
 
-from .base import (Optimizer, OptimizerParams, Point, Problem, StepOutcome, evaluate,
+from .base import (Optimizer, OptimizerParams, Point, Problem, StepOutcome, dot, evaluate, norm,
                    preconditioner)
 
 _EPS = float(np.finfo(np.float64).eps)
@@ -104,16 +104,6 @@ def _kernels():
         from ..kernels import lbfgs
         _lbfgs_kernels = lbfgs
     return _lbfgs_kernels
-
-
-def dot(a, b) -> float:
-    """The fixed-order dot product (:func:`granular.kernels.fixed.dot`: the same bits on every CPU)."""
-    return _kernels().dot(a, b)
-
-
-def norm(a) -> float:
-    """``sqrt(dot(a, a))`` (:func:`granular.kernels.fixed.norm`)."""
-    return _kernels().norm(a)
 
 
 def _trial_point(x, d, alpha, ref):

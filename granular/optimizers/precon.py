@@ -37,19 +37,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..kernels.fixed import inv3, mm   # imported only where a contact network is factorized
+
 __all__ = ["ContactPreconditioner"]
-
-
-def inv3(a):
-    from ..kernels.fixed import inv3 as _inv3
-
-    return _inv3(a)
-
-
-def mm(a, b):
-    from ..kernels.fixed import mm as _mm
-
-    return _mm(a, b)
 
 
 def _ldl(A):
