@@ -162,6 +162,21 @@ class threads:
         return False
 
 
+def link_parallel_kernels() -> None:
+    """Start numba's thread pool (it stays idle) before a cached kernel that calls a parallel
+    one is first loaded.
+
+    numba links a kernel loaded from its cache against the symbols of its threading layer
+    (``allocate_sched``, ``do_scheduling``), which exist only once the pool has started; a
+    non-parallel kernel that calls a parallel one and is loaded before that gets null
+    addresses and crashes when it reaches the parallel code (numba issues #4807, #8578;
+    reproduced here with the compiled polyhedron step).  Idempotent and cheap; the pool's
+    threads sleep until a parallel loop runs (``OMP_WAIT_POLICY=PASSIVE`` under ``granular
+    run``, see :func:`quiet_thread_wait`).
+    """
+    numba.get_num_threads()
+
+
 def quiet_thread_wait() -> None:
     """Let idle OpenMP threads sleep instead of spinning (``OMP_WAIT_POLICY=PASSIVE``).
 

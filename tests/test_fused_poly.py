@@ -1,7 +1,7 @@
 """The compiled L-BFGS iteration of polyhedra in a variable cell is the Python one, bit for bit.
 
 Whole runs with the compiled step on and off (one thread: the serial pair loop; two threads
-with the parallel loop forced on a small scene, which the step leaves to Python), step by step from the same state (memory, γ,
+with the parallel loop forced on a small scene), step by step from the same state (memory, γ,
 D, the problem's cached evaluation with its forces and torques, the residuals, both evaluation
 counters), a handed-back step changing nothing, and the cases where it must not be built.
 """
@@ -67,11 +67,10 @@ def test_compiled_polyhedron_step_is_the_python_step(monkeypatch, seed, shape):
 
 
 @pytest.mark.skipif(numba.config.NUMBA_NUM_THREADS < 2, reason="numba's pool has one thread here")
-def test_the_parallel_pair_loop_stays_in_python(monkeypatch):
-    """Where the Python path would run the parallel pair loop, every step is handed back (a
-    cached numba function calling a parallel one can crash when loaded from the cache, numba
-    issues #4807 and #8578), and the run is the same bits as without the compiled step and as
-    on one thread."""
+def test_compiled_step_with_the_parallel_pair_loop(monkeypatch):
+    """Where the Python path runs the parallel pair loop, the compiled step runs it too (from
+    compiled code), and the run is the same bits as without the compiled step and as on one
+    thread."""
     from granular.kernels import clip
 
     monkeypatch.setattr(clip, "PARALLEL_MIN_PAIRS", 1)   # the parallel loop even for a small scene
@@ -79,8 +78,7 @@ def test_the_parallel_pair_loop_stays_in_python(monkeypatch):
     with threads(2):
         off, _ = _run(monkeypatch, False, spec)
         on, c_on = _run(monkeypatch, True, spec)
-    # taken only while the Verlet list is empty (no pairs: the serial loop, as in Python)
-    assert c_on["taken"] < 0.01 * on.summary["iterations"] < c_on["handed_back"], c_on
+    assert c_on["taken"] > 0.8 * on.summary["iterations"], c_on
     assert on.summary["converged"]
     _same_run(on, off)
     with threads(1):
@@ -142,3 +140,39 @@ def test_compiled_polyhedron_step_applies_only_where_it_is_exact():
     assert not built(base, {"kind": "lbfgs", "precondition": "none"})
     assert not built({**base, "stress": {"pressure": 1e-4, "deviatoric": [[0, 1e-6, 0], [1e-6, 0, 0], [0, 0, 0]]}})
     assert not built({**base, "grains": [{"shape": {"kind": "tetrahedron", "volume": 1.0}, "count": 1}]})
+
+
+_FRESH_PROCESS = r"""
+import granular
+from granular._numba import threads
+from granular.kernels import clip
+from granular.spec import RunSpec
+spec = {"seed": 3, "grains": [{"shape": {"kind": "tetrahedron", "volume": 1.0}, "count": 16}],
+        "potential": {"kind": "overlap-volume", "modulus": 1.0}, "cell": {"kind": "variable"},
+        "stress": {"pressure": 1e-4}, "initial": {"kind": "random", "density": 0.001},
+        "convergence": {"force": 1e-8, "stress": 1e-8, "max_iterations": 300}}
+granular.run(RunSpec.model_validate(spec))        # the compiled step loaded outside any thread block
+clip.PARALLEL_MIN_PAIRS = 1
+with threads(2):
+    r = granular.run(RunSpec.model_validate(spec))   # ... and then running the parallel loop
+print(r.summary["iterations"])
+"""
+
+
+@pytest.mark.skipif(numba.config.NUMBA_NUM_THREADS < 2, reason="numba's pool has one thread here")
+def test_compiled_step_loaded_from_the_cache_runs_the_parallel_loop():
+    """numba links a cached kernel against its threading layer's symbols only if the pool has
+    started: the compiled step, loaded from the cache before any parallel loop ran, once
+    crashed (SIGSEGV) when it reached the parallel pair loop.  Two fresh processes: the
+    first may compile, the second loads everything from the cache."""
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "GRANULAR_FUSED": "1"}
+    env.pop("GRANULAR_THREADS", None)
+    for _ in range(2):
+        out = subprocess.run([sys.executable, "-c", _FRESH_PROCESS], env=env, capture_output=True,
+                             text=True, timeout=600)
+        assert out.returncode == 0, (out.returncode, out.stderr[-2000:])
+        assert int(out.stdout.split()[-1]) == 300

@@ -7,8 +7,7 @@ preconditioner (translations, rotations, cell), the two-loop direction, the disp
 rotation and strain caps, the line search with every evaluation of ``H`` and its gradient, and
 the curvature pair update.  It calls the kernels the Python path calls (``variable_metric``,
 ``geometry``, ``verlet_still_valid``, ``compose_rotvec``, ``to_cartesian``, ``lattice_gradient``,
-``overlap_pair_loop`` (serial: where Python would run the parallel loop, the step is handed
-back), ``rotvec_gradient``, ``metric_derivative``,
+``overlap_pair_loop`` or ``overlap_pair_loop_parallel``, as Python would choose), ``rotvec_gradient``, ``metric_derivative``,
 ``variable_gradient``, ``floored_inverse_stiffness``, the caps, ``two_loop``, the pair update)
 and writes the glue between them as the same IEEE operations in the same order, so an
 iteration gives the Python path's bits (``tests/test_fused_step.py``).  It removes the Python
@@ -26,7 +25,7 @@ from .._numba import jit
 from .cell3 import (floored_inverse_stiffness, geometry, max_displacement, max_row_norm,
                     metric_derivative, strain_radius, variable_curvature, variable_direction,
                     variable_gradient, variable_metric, variable_residuals, verlet_still_valid)
-from .clip import overlap_pair_loop
+from .clip import overlap_pair_loop, overlap_pair_loop_parallel
 from .fixed import dot
 from .lattice import lattice_gradient, to_cartesian
 from .lbfgs import ACCEPT, UPPER, memory_slots, next_trial, trial_verdict, two_loop, update
@@ -51,10 +50,12 @@ def no_poly_evaluation():
 @jit
 def poly_evaluate(x, n, oriented, q_full, q_ref, hr, voff, verts, foff, normals, offsets, goff, gvmap,
                   gnbr, gflab, sp_volume, sp_radius, species, modulus, pair_i, pair_j, pair_shift, s0,
-                  h0inv, reach, margin, pressure, T):
+                  h0inv, reach, margin, pressure, T, par, res, status):
     """``EnthalpyProblem._evaluate`` of polyhedra (overlap volume) in a variable cell without
     deviatoric stress, with the current Verlet list (``ok`` False where it must be rebuilt, the
-    cell is degenerate or a clip overflowed).  Returns ``(ok, H, gradient, energy, n_contacts,
+    cell is degenerate or a clip overflowed).  ``par``: the pair loop shared among numba's threads
+    (:func:`~granular.kernels.clip.overlap_pair_loop_parallel`, ``res``/``status`` its work
+    buffers; the same bits as the serial loop).  Returns ``(ok, H, gradient, energy, n_contacts,
     force_sum, bulk, forces, torques, virial, stiffness, D, g, h, hinv, ginv, V)``."""
     n3 = 3 * n
     nr = oriented.shape[0]
@@ -79,11 +80,15 @@ def poly_evaluate(x, n, oriented, q_full, q_ref, hr, voff, verts, foff, normals,
             q[oriented[m], c] = qr[m, c]
     positions = np.empty((n, 3))                      # BoundPotential.evaluate_lattice: r = s hᵀ
     to_cartesian(s, h, positions)
-    # the serial pair loop only: a cached function that calls a parallel one can crash when it
-    # is loaded from numba's cache (numba issues #4807, #8578); the parallel loop stays in Python
-    out = overlap_pair_loop(voff, verts, foff, normals, offsets, goff, gvmap, gnbr, gflab,
-                            sp_volume, sp_radius, species, positions, q, h, pair_i, pair_j,
-                            pair_shift, modulus, False)
+    # BoundOverlapVolume._run's choice, made by the caller: both loops give the same bits
+    if par:
+        out = overlap_pair_loop_parallel(voff, verts, foff, normals, offsets, goff, gvmap, gnbr, gflab,
+                                         sp_volume, sp_radius, species, positions, q, h, pair_i, pair_j,
+                                         pair_shift, modulus, res, status, False)
+    else:
+        out = overlap_pair_loop(voff, verts, foff, normals, offsets, goff, gvmap, gnbr, gflab,
+                                sp_volume, sp_radius, species, positions, q, h, pair_i, pair_j,
+                                pair_shift, modulus, False)
     e, forces, torques, virial, nc, fsum, _, _, nover, stiffness, bulk = out
     if nover != 0:
         return no_poly_evaluation()
@@ -144,7 +149,7 @@ def poly_lbfgs_step(x, f0, g0, n, oriented, q_full, q_ref, radii, hr, voff, vert
                     goff, gvmap, gnbr, gflab, sp_volume, sp_radius, species, modulus, pair_i, pair_j,
                     pair_shift, s0, h0inv, reach, margin, pressure, T, stiffness_x, n_contacts_x, bulk_x, g_x, ginv_x, h_x, hinv_x, k0, static, disp_num,
                     rotation_limit, strain_limit, S, Y, rho, head, count, alpha_scale, c1, c2,
-                    value_noise_ulps, max_linesearch, expand, curvature_eps):
+                    value_noise_ulps, max_linesearch, expand, curvature_eps, par, res, status):
     """One L-BFGS iteration (see the module docstring); the pair update writes slot ``head``.
 
     Returns ``(status, evaluations, repeats, D, xn, stored, gamma, <the evaluation at xn as
@@ -202,7 +207,7 @@ def poly_lbfgs_step(x, f0, g0, n, oriented, q_full, q_ref, radii, hr, voff, vert
             break
         ev = poly_evaluate(xt, n, oriented, q_full, q_ref, hr, voff, verts, foff, normals, offsets, goff,
                            gvmap, gnbr, gflab, sp_volume, sp_radius, species, modulus, pair_i, pair_j,
-                           pair_shift, s0, h0inv, reach, margin, pressure, T)
+                           pair_shift, s0, h0inv, reach, margin, pressure, T, par, res, status)
         ok_eval, ft, gt = ev[0], ev[1], ev[2]
         if not ok_eval:
             return FALLBACK, 0, 0, D, x, False, 0.0, no_poly_evaluation(), 0.0, 0.0, 0.0

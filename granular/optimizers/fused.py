@@ -136,11 +136,16 @@ def _kp():
 class PolyhedronStep:
     """The compiled step for polyhedra (:func:`granular.kernels.fused_poly.poly_lbfgs_step`):
     the overlap-volume potential in a variable cell without deviatoric stress, the diagonal
-    preconditioner refreshed every iteration, where the pair loop runs serially (one thread, or
-    fewer pairs than the parallel loop needs; otherwise each step is handed back).  Use
+    preconditioner refreshed every iteration; the pair loop serial or shared among numba's
+    threads as :class:`~granular.potentials.overlap_volume.BoundOverlapVolume` would run it.  Use
     :meth:`build` to learn whether it applies."""
 
     def __init__(self, problem, params) -> None:
+        from .._numba import link_parallel_kernels
+
+        # the compiled step calls the parallel pair loop: the pool must exist before numba
+        # loads the step from its cache, whatever the thread count of this run
+        link_parallel_kernels()
         self.problem = problem
         self.params = params
         p = problem
@@ -193,10 +198,9 @@ class PolyhedronStep:
         last, verlet = p._last, p.verlet
         ev = last["ev"]
         pl = verlet.pairs
-        # BoundOverlapVolume._run would run the parallel loop: that stays in Python (a cached
-        # function calling a parallel one can crash when loaded from numba's cache)
-        if active_threads() > 1 and len(pl.i) >= PARALLEL_MIN_PAIRS:
-            return None
+        # BoundOverlapVolume._run's choice of pair loop (the same bits either way)
+        par = active_threads() > 1 and len(pl.i) >= PARALLEL_MIN_PAIRS
+        res, status = self.problem.potential._buffers(len(pl.i))
         out = _kp().poly_lbfgs_step(
             point.x, point.value, point.gradient, p.n, self.oriented, p.q_full, p.q_ref, self.radii,
             p.cell._hr, *self.tables, self.volumes, self.sp_radius, self.species, self.modulus,
@@ -206,7 +210,7 @@ class PolyhedronStep:
             last["g"], last["ginv"], last["h"], last["hinv"], self.k0, self.static, self.disp_num,
             self.rotation_limit, self.strain_limit, mem.S, mem.Y, mem.rho, mem.head, mem.count,
             st.alpha_scale, prm.c1, prm.c2, prm.value_noise_ulps, prm.max_linesearch, prm.expand,
-            prm.curvature_eps)
+            prm.curvature_eps, par, res, status)
         status_, nev, repeats, D, xn, stored, gamma, e, fmax, tmax, stress = out
         if status_ != 0:
             return None
