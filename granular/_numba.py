@@ -118,8 +118,9 @@ class threads:
     ``n`` is capped at :func:`all_threads`; ``None`` leaves the current setting.
     The previous count is restored on exit.  The setting is per calling thread
     (granular's own, and numba's), so the block affects nothing outside it.
-    Outside any block the kernels run on the calling thread alone and numba's
-    thread pool is never started; ``granular run`` wraps the run in
+    Outside any block the kernels run on the calling thread alone (numba's pool
+    is started, idle, only where a compiled optimizer step needs its symbols:
+    :func:`link_parallel_kernels`); ``granular run`` wraps the run in
     ``threads(--threads or $GRANULAR_THREADS or all cores)``.  Results never
     depend on ``n``: every parallel kernel writes per-item outputs and reduces
     them serially in item order.
@@ -170,9 +171,10 @@ def link_parallel_kernels() -> None:
     (``allocate_sched``, ``do_scheduling``), which exist only once the pool has started; a
     non-parallel kernel that calls a parallel one and is loaded before that gets null
     addresses and crashes when it reaches the parallel code (numba issues #4807, #8578;
-    reproduced here with the compiled polyhedron step).  Idempotent and cheap; the pool's
-    threads sleep until a parallel loop runs (``OMP_WAIT_POLICY=PASSIVE`` under ``granular
-    run``, see :func:`quiet_thread_wait`).
+    reproduced here with the compiled polyhedron step).  Idempotent and cheap.  Under the
+    ``omp`` layer (GNU OpenMP, this project's usual one) it creates no thread: the process's
+    thread count stays the same until a parallel loop runs, so a one-thread run is as safe to
+    fork as before.
     """
     numba.get_num_threads()
 
