@@ -143,10 +143,19 @@ def test_compiled_polyhedron_step_applies_only_where_it_is_exact():
 
 
 _FRESH_PROCESS = r"""
+import sys
 import granular
-from granular._numba import threads
+from granular._numba import active_threads, threads
 from granular.kernels import clip
+from granular.optimizers import fused
 from granular.spec import RunSpec
+taken = [0]
+step = fused.PolyhedronStep.step
+def counting(self, point, st):
+    out = step(self, point, st)
+    taken[0] += out is not None and active_threads() > 1
+    return out
+fused.PolyhedronStep.step = counting
 spec = {"seed": 3, "grains": [{"shape": {"kind": "tetrahedron", "volume": 1.0}, "count": 16}],
         "potential": {"kind": "overlap-volume", "modulus": 1.0}, "cell": {"kind": "variable"},
         "stress": {"pressure": 1e-4}, "initial": {"kind": "random", "density": 0.001},
@@ -155,7 +164,7 @@ granular.run(RunSpec.model_validate(spec))        # the compiled step loaded out
 clip.PARALLEL_MIN_PAIRS = 1
 with threads(2):
     r = granular.run(RunSpec.model_validate(spec))   # ... and then running the parallel loop
-print(r.summary["iterations"])
+print(r.summary["iterations"], taken[0])
 """
 
 
@@ -164,7 +173,10 @@ def test_compiled_step_loaded_from_the_cache_runs_the_parallel_loop():
     """numba links a cached kernel against its threading layer's symbols only if the pool has
     started: the compiled step, loaded from the cache before any parallel loop ran, once
     crashed (SIGSEGV) when it reached the parallel pair loop.  Two fresh processes: the
-    first may compile, the second loads everything from the cache."""
+    first may compile, the second loads everything from the cache.  The crash needs a cache
+    in which the step was compiled against an already cached parallel loop, which this test
+    meets only after such a history (e.g. a developer's tree);
+    :func:`test_compiled_step_compiled_against_a_cached_parallel_loop` builds that state."""
     import os
     import subprocess
     import sys
@@ -175,4 +187,29 @@ def test_compiled_step_loaded_from_the_cache_runs_the_parallel_loop():
         out = subprocess.run([sys.executable, "-c", _FRESH_PROCESS], env=env, capture_output=True,
                              text=True, timeout=600)
         assert out.returncode == 0, (out.returncode, out.stderr[-2000:])
-        assert int(out.stdout.split()[-1]) == 300
+        iterations, parallel_steps = map(int, out.stdout.split()[-2:])
+        assert iterations == 300
+        assert parallel_steps > 200          # compiled steps that ran the parallel loop
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(numba.config.NUMBA_NUM_THREADS < 2, reason="numba's pool has one thread here")
+def test_compiled_step_compiled_against_a_cached_parallel_loop(tmp_path):
+    """The state that crashed, built on purpose in a private numba cache: (1) a run without the
+    compiled step caches the parallel loop; (2) a second process compiles the step against
+    that cached loop, which numba then caches without the hook that starts the pool on
+    reload; (3) a third process loads the step outside any thread block and runs the parallel
+    loop from it.  Without ``link_parallel_kernels`` step (3) dies with SIGSEGV (seen on
+    numba 0.68.1); minutes of compiling, hence ``slow``."""
+    import os
+    import subprocess
+    import sys
+
+    base = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "numba")}
+    base.pop("GRANULAR_THREADS", None)
+    warm = _FRESH_PROCESS.replace("granular.run(RunSpec.model_validate(spec))        #", "#", 1)
+    for script, fused_on in ((warm, "0"), (warm, "1"), (_FRESH_PROCESS, "1")):
+        out = subprocess.run([sys.executable, "-c", script], env={**base, "GRANULAR_FUSED": fused_on},
+                             capture_output=True, text=True, timeout=1800)
+        assert out.returncode == 0, (fused_on, out.returncode, out.stderr[-2000:])
+    assert int(out.stdout.split()[-1]) > 200
