@@ -50,12 +50,14 @@ def no_poly_evaluation():
 @jit
 def poly_evaluate(x, n, oriented, q_full, q_ref, hr, voff, verts, foff, normals, offsets, goff, gvmap,
                   gnbr, gflab, sp_volume, sp_radius, species, modulus, pair_i, pair_j, pair_shift, s0,
-                  h0inv, reach, margin, pressure, T, par, res, status):
+                  h0inv, reach, margin, pressure, T, par, res, status, per_pair):
     """``EnthalpyProblem._evaluate`` of polyhedra (overlap volume) in a variable cell without
     deviatoric stress, with the current Verlet list (``ok`` False where it must be rebuilt, the
     cell is degenerate or a clip overflowed).  ``par``: the pair loop shared among numba's threads
     (:func:`~granular.kernels.clip.overlap_pair_loop_parallel`, ``res``/``status`` its work
-    buffers; the same bits as the serial loop).  Returns ``(ok, H, gradient, energy, n_contacts,
+    buffers; the same bits as the serial loop).  ``per_pair`` is ``False`` from the caller: a
+    run-time value, so that numba calls the pair loops with the signature the Python path
+    compiles and caches (a literal ``False`` would compile another copy of each).  Returns ``(ok, H, gradient, energy, n_contacts,
     force_sum, bulk, forces, torques, virial, stiffness, D, g, h, hinv, ginv, V)``."""
     n3 = 3 * n
     nr = oriented.shape[0]
@@ -84,11 +86,11 @@ def poly_evaluate(x, n, oriented, q_full, q_ref, hr, voff, verts, foff, normals,
     if par:
         out = overlap_pair_loop_parallel(voff, verts, foff, normals, offsets, goff, gvmap, gnbr, gflab,
                                          sp_volume, sp_radius, species, positions, q, h, pair_i, pair_j,
-                                         pair_shift, modulus, res, status, False)
+                                         pair_shift, modulus, res, status, per_pair)
     else:
         out = overlap_pair_loop(voff, verts, foff, normals, offsets, goff, gvmap, gnbr, gflab,
                                 sp_volume, sp_radius, species, positions, q, h, pair_i, pair_j,
-                                pair_shift, modulus, False)
+                                pair_shift, modulus, per_pair)
     e, forces, torques, virial, nc, fsum, _, _, nover, stiffness, bulk = out
     if nover != 0:
         return no_poly_evaluation()
@@ -149,7 +151,8 @@ def poly_lbfgs_step(x, f0, g0, n, oriented, q_full, q_ref, radii, hr, voff, vert
                     goff, gvmap, gnbr, gflab, sp_volume, sp_radius, species, modulus, pair_i, pair_j,
                     pair_shift, s0, h0inv, reach, margin, pressure, T, stiffness_x, n_contacts_x, bulk_x, g_x, ginv_x, h_x, hinv_x, k0, static, disp_num,
                     rotation_limit, strain_limit, S, Y, rho, head, count, alpha_scale, c1, c2,
-                    value_noise_ulps, max_linesearch, expand, curvature_eps, par, res, status):
+                    value_noise_ulps, max_linesearch, expand, curvature_eps, par, res, status,
+                    per_pair):
     """One L-BFGS iteration (see the module docstring); the pair update writes slot ``head``.
 
     Returns ``(status, evaluations, repeats, D, xn, stored, gamma, <the evaluation at xn as
@@ -207,7 +210,8 @@ def poly_lbfgs_step(x, f0, g0, n, oriented, q_full, q_ref, radii, hr, voff, vert
             break
         ev = poly_evaluate(xt, n, oriented, q_full, q_ref, hr, voff, verts, foff, normals, offsets, goff,
                            gvmap, gnbr, gflab, sp_volume, sp_radius, species, modulus, pair_i, pair_j,
-                           pair_shift, s0, h0inv, reach, margin, pressure, T, par, res, status)
+                           pair_shift, s0, h0inv, reach, margin, pressure, T, par, res, status,
+                           per_pair)
         ok_eval, ft, gt = ev[0], ev[1], ev[2]
         if not ok_eval:
             return FALLBACK, 0, 0, D, x, False, 0.0, no_poly_evaluation(), 0.0, 0.0, 0.0

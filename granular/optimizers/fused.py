@@ -214,7 +214,7 @@ class PolyhedronStep:
             last["g"], last["ginv"], last["h"], last["hinv"], self.k0, self.static, self.disp_num,
             self.rotation_limit, self.strain_limit, mem.S, mem.Y, mem.rho, mem.head, mem.count,
             st.alpha_scale, prm.c1, prm.c2, prm.value_noise_ulps, prm.max_linesearch, prm.expand,
-            prm.curvature_eps, par, res, status)
+            prm.curvature_eps, par, res, status, False)
         status_, nev, repeats, D, xn, stored, gamma, e, fmax, tmax, stress = out
         if status_ != 0:
             return None
