@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from conftest import run_cli, write_json
-from granular._numba import THREADS_ENV, thread_count, threads
+from granular._numba import THREADS_ENV, link_parallel_kernels, thread_count, threads
 from granular.kernels import clip
 from granular.kernels.rotation import random_quaternions
 from granular.shapes import create
@@ -46,6 +46,7 @@ def test_pair_loop_identical_for_one_and_two_threads():
     m = len(args[15])
     res = np.full((m + 7, clip.PAIR_RESULT_SIZE), np.nan)     # larger than needed, garbage inside
     status = np.full(m + 7, 1, dtype=np.int8)
+    link_parallel_kernels()     # a direct call outside threads(n > 1): see its docstring
     with threads(1):
         one = clip.overlap_pair_loop_parallel(*args, res, status)
     with threads(2):

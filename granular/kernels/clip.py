@@ -1095,6 +1095,11 @@ def overlap_pair_loop_parallel(voff, verts, foff, normals, offsets, goff, gvmap,
     contents are overwritten); a caller that evaluates many times keeps them, so
     that large lists do not map and zero fresh memory at every call (at 700 000
     pairs that cost 30 % more CPU on two threads).
+
+    Called from Python outside a ``granular._numba.threads(n > 1)`` block, call
+    :func:`granular._numba.link_parallel_kernels` first: this is a non-parallel kernel
+    calling a parallel one, which numba may load from its cache unlinked until its thread
+    pool has started (the potential calls it only inside such a block).
     """
     n = positions.shape[0]
     m = pair_i.shape[0]
