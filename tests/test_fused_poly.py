@@ -160,12 +160,28 @@ spec = {"seed": 3, "grains": [{"shape": {"kind": "tetrahedron", "volume": 1.0}, 
         "potential": {"kind": "overlap-volume", "modulus": 1.0}, "cell": {"kind": "variable"},
         "stress": {"pressure": 1e-4}, "initial": {"kind": "random", "density": 0.001},
         "convergence": {"force": 1e-8, "stress": 1e-8, "max_iterations": 300}}
-granular.run(RunSpec.model_validate(spec))        # the compiled step loaded outside any thread block
+if sys.argv[1] == "outside":
+    granular.run(RunSpec.model_validate(spec))    # the compiled step loaded outside any thread block
 clip.PARALLEL_MIN_PAIRS = 1
 with threads(2):
     r = granular.run(RunSpec.model_validate(spec))   # ... and then running the parallel loop
 print(r.summary["iterations"], taken[0])
 """
+
+
+def _fresh_process(first_run: str, env: dict) -> tuple[int, int]:
+    """Run :data:`_FRESH_PROCESS` in a new interpreter (``first_run``: ``"outside"`` for a run
+    outside any thread block first, else ``"no"``); ``(iterations, parallel compiled steps)``."""
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in {**os.environ, **env}.items() if k != "GRANULAR_THREADS"}
+    out = subprocess.run([sys.executable, "-c", _FRESH_PROCESS, first_run], env=env,
+                         capture_output=True, text=True, timeout=1800)
+    assert out.returncode == 0, (env.get("GRANULAR_FUSED"), out.returncode, out.stderr[-2000:])
+    iterations, parallel_steps = map(int, out.stdout.split()[-2:])
+    return iterations, parallel_steps
 
 
 @pytest.mark.skipif(numba.config.NUMBA_NUM_THREADS < 2, reason="numba's pool has one thread here")
@@ -177,17 +193,8 @@ def test_compiled_step_loaded_from_the_cache_runs_the_parallel_loop():
     in which the step was compiled against an already cached parallel loop, which this test
     meets only after such a history (e.g. a developer's tree);
     :func:`test_compiled_step_compiled_against_a_cached_parallel_loop` builds that state."""
-    import os
-    import subprocess
-    import sys
-
-    env = {**os.environ, "GRANULAR_FUSED": "1"}
-    env.pop("GRANULAR_THREADS", None)
     for _ in range(2):
-        out = subprocess.run([sys.executable, "-c", _FRESH_PROCESS], env=env, capture_output=True,
-                             text=True, timeout=600)
-        assert out.returncode == 0, (out.returncode, out.stderr[-2000:])
-        iterations, parallel_steps = map(int, out.stdout.split()[-2:])
+        iterations, parallel_steps = _fresh_process("outside", {"GRANULAR_FUSED": "1"})
         assert iterations == 300
         assert parallel_steps > 200          # compiled steps that ran the parallel loop
 
@@ -201,15 +208,9 @@ def test_compiled_step_compiled_against_a_cached_parallel_loop(tmp_path):
     reload; (3) a third process loads the step outside any thread block and runs the parallel
     loop from it.  Without ``link_parallel_kernels`` step (3) dies with SIGSEGV (seen on
     numba 0.68.1); minutes of compiling, hence ``slow``."""
-    import os
-    import subprocess
-    import sys
-
-    base = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "numba")}
-    base.pop("GRANULAR_THREADS", None)
-    warm = _FRESH_PROCESS.replace("granular.run(RunSpec.model_validate(spec))        #", "#", 1)
-    for script, fused_on in ((warm, "0"), (warm, "1"), (_FRESH_PROCESS, "1")):
-        out = subprocess.run([sys.executable, "-c", script], env={**base, "GRANULAR_FUSED": fused_on},
-                             capture_output=True, text=True, timeout=1800)
-        assert out.returncode == 0, (fused_on, out.returncode, out.stderr[-2000:])
-    assert int(out.stdout.split()[-1]) > 200
+    cache = {"NUMBA_CACHE_DIR": str(tmp_path / "numba")}
+    _fresh_process("no", {**cache, "GRANULAR_FUSED": "0"})
+    _fresh_process("no", {**cache, "GRANULAR_FUSED": "1"})
+    iterations, parallel_steps = _fresh_process("outside", {**cache, "GRANULAR_FUSED": "1"})
+    assert iterations == 300
+    assert parallel_steps > 200

@@ -142,6 +142,7 @@ class PolyhedronStep:
 
     def __init__(self, problem, params) -> None:
         from .._numba import link_parallel_kernels
+        from ..kernels.clip import PAIR_RESULT_SIZE
 
         # the compiled step calls the parallel pair loop: the pool must exist before numba
         # loads the step from its cache, whatever the thread count of this run
@@ -165,8 +166,6 @@ class PolyhedronStep:
         self.strain_limit = float(p.limits.strain)
         self._shift_of = None     # (pair list, its shifts as float64)
         # the serial loop's stand-ins for the parallel loop's work buffers (never read)
-        from ..kernels.clip import PAIR_RESULT_SIZE
-
         self._no_buffers = (np.empty((0, PAIR_RESULT_SIZE)), np.empty(0, dtype=np.int8))
 
     @classmethod
@@ -204,7 +203,7 @@ class PolyhedronStep:
         pl = verlet.pairs
         # BoundOverlapVolume._run's choice of pair loop (the same bits either way)
         par = active_threads() > 1 and len(pl.i) >= PARALLEL_MIN_PAIRS
-        res, status = self.problem.potential._buffers(len(pl.i)) if par else self._no_buffers
+        res, status = p.potential._buffers(len(pl.i)) if par else self._no_buffers
         out = _kp().poly_lbfgs_step(
             point.x, point.value, point.gradient, p.n, self.oriented, p.q_full, p.q_ref, self.radii,
             p.cell._hr, *self.tables, self.volumes, self.sp_radius, self.species, self.modulus,
