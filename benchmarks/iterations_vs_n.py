@@ -3,7 +3,10 @@
 Each run is ``examples/spheres_1600.json`` (harmonic bidisperse spheres, 1:1.4, half and half,
 variable cell, φ0 = 0.001, p = 1e-4, residuals 1e-8) with the counts set to N/2 and N/2 and
 the seed replaced, on one thread, under the spec's own iteration limit (``"auto"``) unless
-``--max-iterations`` is given.  Every run prints one JSON line (N, seed, iterations,
+``--max-iterations`` is given.  ``--optimizer`` and ``--cell`` replace those entries,
+``--density`` the initial packing fraction (with a fixed cell, that of the whole run) and
+``--pressure`` the imposed pressure: the same quench nearer to or farther from jamming
+(docs/performance.md, "Where the growth comes from").  Every run prints one JSON line (N, seed, iterations,
 evaluations, converged, CPU and wall seconds, φ, load); ``--fit`` reads such lines (files or
 standard input) and fits ``iterations ∝ N^a`` by least squares on ``log`` of the per-N mean
 over seeds, with the standard error of ``a`` from the residuals and, beside it, the range of
@@ -36,8 +39,13 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def spec_for(n: int, seed: int, max_iterations, optimizer: dict | None = None,
-             cell: dict | None = None) -> dict:
+             cell: dict | None = None, density: float | None = None,
+             pressure: float | None = None) -> dict:
     spec = json.loads((ROOT / "examples" / "spheres_1600.json").read_text())
+    if pressure is not None:
+        spec["stress"]["pressure"] = pressure
+    if density is not None:
+        spec["initial"]["density"] = density
     if optimizer is not None:
         spec["optimizer"] = optimizer
     if cell is not None:
@@ -51,11 +59,12 @@ def spec_for(n: int, seed: int, max_iterations, optimizer: dict | None = None,
 
 
 def run_one(n: int, seed: int, max_iterations=None, optimizer: dict | None = None,
-            cell: dict | None = None) -> dict:
+            cell: dict | None = None, density: float | None = None,
+            pressure: float | None = None) -> dict:
     from granular._numba import threads
     from granular.simulation import Simulation
 
-    sim = Simulation(spec_for(n, seed, max_iterations, optimizer, cell))
+    sim = Simulation(spec_for(n, seed, max_iterations, optimizer, cell, density, pressure))
     load0 = os.getloadavg()[0]
     t0, c0 = time.perf_counter(), time.process_time()
     with threads(1):
@@ -65,6 +74,7 @@ def run_one(n: int, seed: int, max_iterations=None, optimizer: dict | None = Non
     return {"n": n, "seed": seed, "optimizer": sim.spec.optimizer["kind"], "cell": sim.spec.cell["kind"],
             "iterations": s["iterations"], "evaluations": s["evaluations"],
             "converged": bool(s["converged"]), "limit": sim.spec.convergence.iteration_limit(n),
+            "density0": sim.spec.initial.density, "pressure": sim.spec.stress.pressure,
             "cpu_s": round(cpu, 2), "wall_s": round(wall, 2), "density": s.get("density"),
             "load": [round(load0, 2), round(os.getloadavg()[0], 2)]}
 
@@ -107,6 +117,11 @@ def main(argv=None):
                     help='the spec\'s optimizer entry, e.g. \'{"kind": "fire"}\' (default: the example\'s L-BFGS)')
     ap.add_argument("--cell", default=None, metavar="JSON",
                     help='the spec\'s cell entry, e.g. \'{"kind": "fixed-shape"}\' (default: variable)')
+    ap.add_argument("--density", type=float, default=None,
+                    help="initial packing fraction (default: the example's 0.001); with a fixed cell, "
+                         "the packing fraction of the run")
+    ap.add_argument("--pressure", type=float, default=None,
+                    help="the imposed pressure (default: the example's 1e-4)")
     ap.add_argument("--fit", nargs="*", default=None, metavar="JSONL",
                     help="fit the exponent from these files (none: standard input) instead of running")
     ap.add_argument("--from", dest="lo", type=int, default=400)
@@ -122,7 +137,8 @@ def main(argv=None):
         for seed in args.seeds:
             print(json.dumps(run_one(n, seed, args.max_iterations,
                                      None if args.optimizer is None else json.loads(args.optimizer),
-                                     None if args.cell is None else json.loads(args.cell))), flush=True)
+                                     None if args.cell is None else json.loads(args.cell),
+                                     args.density, args.pressure)), flush=True)
 
 
 if __name__ == "__main__":
