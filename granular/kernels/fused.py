@@ -25,7 +25,7 @@ from .cell3 import (floored_inverse_stiffness, geometry, max_displacement, max_r
                     metric_derivative, strain_radius, variable_curvature, variable_direction,
                     variable_gradient, variable_metric, variable_residuals, verlet_still_valid)
 from .fixed import dot   # the fixed-order dot product (the same bits on every CPU)
-from .lbfgs import ACCEPT, UPPER, memory_slots, next_trial, trial_verdict, two_loop, update
+from .lbfgs import line_search_advance, memory_slots, two_loop, update
 from .spheres import harmonic_lattice
 from .vector import all_finite, all_positive_finite, same_vector, trial_point
 
@@ -168,25 +168,16 @@ def sphere_lbfgs_step(x, f0, g0, n, hr, diameters, epsilon, pair_i, pair_j, pair
         dphi = dot(gt, d)
         if not np.isfinite(dphi):
             return FALLBACK, 0, 0, D, x, False, 0.0, no_evaluation(), 0.0, 0.0
-        verdict = trial_verdict(ft, dphi, alpha, f0, dphi0, c1, c2, eps_f)
-        accept = verdict == ACCEPT
-        if verdict == UPPER:
-            have_hi = True
-            hi_alpha, hi_f, hi_dphi = alpha, ft, dphi
-        elif not accept:
-            lo_alpha, lo_x, lo_f, lo_dphi = alpha, xt, ft, dphi
-            if not have_hi and alpha >= amax * (1.0 - 1e-12):
-                accept = True   # at the cap, still descending
+        (accept, lower, alpha, lo_alpha, lo_f, lo_dphi, have_hi, hi_alpha, hi_f, hi_dphi,
+         width_prev) = line_search_advance(alpha, ft, dphi, f0, dphi0, c1, c2, eps_f, amax, expand,
+                                           lo_alpha, lo_f, lo_dphi, have_hi, hi_alpha, hi_f, hi_dphi,
+                                           width_prev)
+        if lower:
+            lo_x = xt
         if accept:
             stored, gamma = update(x, xt, g0, gt, D, S, Y, rho, head, curvature_eps)
             # EnthalpyProblem._core_residuals' two kernel calls, at xt
             fmax = max_row_norm(ev[7])
             cres = variable_residuals(hr, ev[10], ev[14], pressure, ev[15])
             return DONE, nev, repeats, D, xt, stored, gamma, ev, fmax, cres.max()
-        # next trial
-        if not have_hi:
-            v = expand * alpha
-            alpha = v if v < amax else amax
-            continue
-        alpha, width_prev = next_trial(lo_alpha, lo_f, lo_dphi, hi_alpha, hi_f, hi_dphi, True, width_prev)
     return FALLBACK, 0, 0, D, x, False, 0.0, no_evaluation(), 0.0, 0.0

@@ -28,7 +28,7 @@ from .cell3 import (floored_inverse_stiffness, geometry, max_displacement, max_r
 from .clip import overlap_pair_loop, overlap_pair_loop_parallel
 from .fixed import dot
 from .lattice import lattice_gradient, to_cartesian
-from .lbfgs import ACCEPT, UPPER, memory_slots, next_trial, trial_verdict, two_loop, update
+from .lbfgs import line_search_advance, memory_slots, two_loop, update
 from .rotation import compose_rotvec, rotvec_gradient
 from .vector import all_finite, all_positive_finite, same_vector, trial_point
 
@@ -224,15 +224,12 @@ def poly_lbfgs_step(x, f0, g0, n, oriented, q_full, q_ref, radii, hr, voff, vert
         dphi = dot(gt, d)
         if not np.isfinite(dphi):
             return FALLBACK, 0, 0, D, x, False, 0.0, no_poly_evaluation(), 0.0, 0.0, 0.0
-        verdict = trial_verdict(ft, dphi, alpha, f0, dphi0, c1, c2, eps_f)
-        accept = verdict == ACCEPT
-        if verdict == UPPER:
-            have_hi = True
-            hi_alpha, hi_f, hi_dphi = alpha, ft, dphi
-        elif not accept:
-            lo_alpha, lo_x, lo_f, lo_dphi = alpha, xt, ft, dphi
-            if not have_hi and alpha >= amax * (1.0 - 1e-12):
-                accept = True   # at the cap, still descending
+        (accept, lower, alpha, lo_alpha, lo_f, lo_dphi, have_hi, hi_alpha, hi_f, hi_dphi,
+         width_prev) = line_search_advance(alpha, ft, dphi, f0, dphi0, c1, c2, eps_f, amax, expand,
+                                           lo_alpha, lo_f, lo_dphi, have_hi, hi_alpha, hi_f, hi_dphi,
+                                           width_prev)
+        if lower:
+            lo_x = xt
         if accept:
             stored, gamma = update(x, xt, g0, gt, D, S, Y, rho, head, curvature_eps)
             # EnthalpyProblem._core_residuals' kernel calls, at xt
@@ -240,9 +237,4 @@ def poly_lbfgs_step(x, f0, g0, n, oriented, q_full, q_ref, radii, hr, voff, vert
             tmax = max_row_norm(ev[8])
             cres = variable_residuals(hr, ev[11], ev[15], pressure, ev[16])
             return DONE, nev, repeats, D, xt, stored, gamma, ev, fmax, tmax, cres.max()
-        if not have_hi:
-            v = expand * alpha
-            alpha = v if v < amax else amax
-            continue
-        alpha, width_prev = next_trial(lo_alpha, lo_f, lo_dphi, hi_alpha, hi_f, hi_dphi, True, width_prev)
     return FALLBACK, 0, 0, D, x, False, 0.0, no_poly_evaluation(), 0.0, 0.0, 0.0

@@ -165,3 +165,35 @@ def next_trial(lo_alpha, lo_f, lo_dphi, hi_alpha, hi_f, hi_dphi, hi_finite, widt
     if upper < a_new:
         a_new = upper
     return a_new, width
+
+
+@jit(inline=True)
+def line_search_advance(alpha, ft, dphi, f0, dphi0, c1, c2, eps_f, amax, expand, lo_alpha, lo_f, lo_dphi,
+                        have_hi, hi_alpha, hi_f, hi_dphi, width_prev):
+    """One finite trial of the compiled steps' line search (``LBFGS._line_search``, the same
+    operations in the same order): the trial's verdict, the bracket's update and the next trial.
+
+    Returns ``(accept, lower, alpha, lo_alpha, lo_f, lo_dphi, have_hi, hi_alpha, hi_f, hi_dphi,
+    width_prev)``: ``accept`` ends the search at this trial (on the Wolfe conditions, or at the
+    step cap ``amax`` while still descending with no upper end), ``lower`` says the trial became
+    the bracket's lower end (the caller keeps its point), ``alpha`` is the next trial (this one
+    where ``accept``): ``expand`` times this one up to ``amax`` while no upper end is known,
+    else :func:`next_trial` inside the bracket."""
+    verdict = trial_verdict(ft, dphi, alpha, f0, dphi0, c1, c2, eps_f)
+    accept = verdict == ACCEPT
+    lower = False
+    if verdict == UPPER:
+        have_hi = True
+        hi_alpha, hi_f, hi_dphi = alpha, ft, dphi
+    elif not accept:
+        lower = True
+        lo_alpha, lo_f, lo_dphi = alpha, ft, dphi
+        if not have_hi and alpha >= amax * (1.0 - 1e-12):
+            accept = True   # at the cap, still descending
+    if not accept:
+        if not have_hi:
+            v = expand * alpha
+            alpha = v if v < amax else amax
+        else:
+            alpha, width_prev = next_trial(lo_alpha, lo_f, lo_dphi, hi_alpha, hi_f, hi_dphi, True, width_prev)
+    return accept, lower, alpha, lo_alpha, lo_f, lo_dphi, have_hi, hi_alpha, hi_f, hi_dphi, width_prev
