@@ -40,8 +40,10 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def spec_for(n: int, seed: int, max_iterations, optimizer: dict | None = None,
              cell: dict | None = None, density: float | None = None,
-             pressure: float | None = None) -> dict:
+             pressure: float | None = None, protocol: dict | None = None) -> dict:
     spec = json.loads((ROOT / "examples" / "spheres_1600.json").read_text())
+    if protocol is not None:
+        spec["protocol"] = protocol
     if pressure is not None:
         spec["stress"]["pressure"] = pressure
     if density is not None:
@@ -60,21 +62,28 @@ def spec_for(n: int, seed: int, max_iterations, optimizer: dict | None = None,
 
 def run_one(n: int, seed: int, max_iterations=None, optimizer: dict | None = None,
             cell: dict | None = None, density: float | None = None,
-            pressure: float | None = None) -> dict:
+            pressure: float | None = None, protocol: dict | None = None) -> dict:
     from granular._numba import threads
     from granular.simulation import Simulation
 
-    sim = Simulation(spec_for(n, seed, max_iterations, optimizer, cell, density, pressure))
+    sim = Simulation(spec_for(n, seed, max_iterations, optimizer, cell, density, pressure, protocol))
     load0 = os.getloadavg()[0]
     t0, c0 = time.perf_counter(), time.process_time()
     with threads(1):
         result = sim.run()
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     s = result.summary
+    fixed = sim.spec.cell["kind"] == "fixed"
     return {"n": n, "seed": seed, "optimizer": sim.spec.optimizer["kind"], "cell": sim.spec.cell["kind"],
             "iterations": s["iterations"], "evaluations": s["evaluations"],
             "converged": bool(s["converged"]), "limit": sim.spec.convergence.iteration_limit(n),
-            "density0": sim.spec.initial.density, "pressure": sim.spec.stress.pressure,
+            "density0": sim.spec.initial.density,
+            # a fixed cell ignores the imposed pressure: its end pressure p_int says how far
+            # above jamming the packing is
+            "pressure": None if fixed else sim.spec.stress.pressure,
+            "p_int": s["pressure_ratio"] * s["pressure_ext"], "Z": s.get("contact_number"),
+            "protocol": sim.spec.protocol["kind"],
+            "stage_iterations": [st["iterations"] for st in result.stages],
             "cpu_s": round(cpu, 2), "wall_s": round(wall, 2), "density": s.get("density"),
             "load": [round(load0, 2), round(os.getloadavg()[0], 2)]}
 
@@ -121,7 +130,10 @@ def main(argv=None):
                     help="initial packing fraction (default: the example's 0.001); with a fixed cell, "
                          "the packing fraction of the run")
     ap.add_argument("--pressure", type=float, default=None,
-                    help="the imposed pressure (default: the example's 1e-4)")
+                    help="the imposed pressure (default: the example's 1e-4; a fixed cell ignores it)")
+    ap.add_argument("--protocol", default=None, metavar="JSON",
+                    help='the spec\'s protocol entry, e.g. \'{"kind": "pressure-ladder", "factor": 0.1, '
+                         '"steps": 2}\' with --pressure 1e-2 (compress, then decompress to 1e-4)')
     ap.add_argument("--fit", nargs="*", default=None, metavar="JSONL",
                     help="fit the exponent from these files (none: standard input) instead of running")
     ap.add_argument("--from", dest="lo", type=int, default=400)
@@ -138,7 +150,9 @@ def main(argv=None):
             print(json.dumps(run_one(n, seed, args.max_iterations,
                                      None if args.optimizer is None else json.loads(args.optimizer),
                                      None if args.cell is None else json.loads(args.cell),
-                                     args.density, args.pressure)), flush=True)
+                                     args.density, args.pressure,
+                                     None if args.protocol is None else json.loads(args.protocol))),
+                  flush=True)
 
 
 if __name__ == "__main__":
