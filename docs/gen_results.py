@@ -41,6 +41,7 @@ SWEEPS = {
     "paper_octahedral_400": "400 grains of the octahedral family s = 0…1 (Figs. 7, 8)",
     "paper_octahedral_1600": "1600 grains of the octahedral family s = 0…1, the paper's N (Figs. 7, 8)",
     "paper_octahedral_ladder_200": "200 grains of the octahedral family, φ_J by a pressure ladder (Fig. 7b)",
+    "paper_octahedral_ladder_1600": "1600 grains of the octahedral family, φ_J by a pressure ladder 1e-4 → 1e-6 Y, the paper's N (Fig. 7b)",
     "paper_octahedral_ladder_deep_200": "200 grains of the octahedral family, ladder 1e-4 → 1e-8 Y (Fig. 7b)",
     "paper_tetrahedra_oscillatory_shear": "100 tetrahedra, oscillatory shear (Fig. 4)",
     "paper_tetrahedra_oscillatory_shear_fixed_cell":
