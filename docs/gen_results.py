@@ -203,7 +203,10 @@ def table(rows: list[dict]) -> str:
     params = keys[keys.index("name") + 1:keys.index("status")]  # the varied parameters
     cols = [c for c in COLUMNS if any(r.get(c[0]) not in (None, "") and not (isinstance(r.get(c[0]), float)
                                       and math.isnan(r[c[0]])) for r in rows)]
-    head = "| " + " | ".join(params + [c[1] for c in cols]) + " |"
+    # a ladder's summary holds its last stage: φ, Z, ⟨Z_ff⟩ and S2 at the lowest pressure
+    ladder = any(c[0] == "jamming_density" for c in cols)
+    names = [("φ (lowest p; Z, ⟨Z_ff⟩, S2 there too)" if ladder and c[0] == "density" else c[1]) for c in cols]
+    head = "| " + " | ".join(params + names) + " |"
     sep = "|" + "---|" * (len(params) + len(cols))
     body = ["| " + " | ".join([str(r[p]) for p in params] + [_fmt(r.get(c[0]), c[2]) for c in cols]) + " |"
             for r in rows]
@@ -483,8 +486,8 @@ NOTES = """## Notes
   (tetrahedra, as in the paper's Fig. 4) and 100, 400 and 1600 cubes (the paper: 1600).  All on
   the 2-core development machine, two runs at a time, while other jobs ran.  At the paper's N,
   `examples/sweeps/paper_octahedral_1600.json` was begun (≈ 2–5 CPU-minutes a point; the sweep
-  resumes the rest) and `paper_octahedral_ladder_1600.json` is specified, not run (`granular sweep …
-  --dry-run` estimates 12 CPU-hours).
+  resumes the rest) and `paper_octahedral_ladder_1600.json` was begun in session 10 (seed 1 of
+  s = 0 and 0.25; `granular sweep … --dry-run` estimates 12 CPU-hours for its 40 points).
   Residuals 1e-8 for hydrostatic runs, 1e-6 for shear steps; `convergence.max_wall_time_s`
   caps each run.
 * **φ_J against φ at p = 1e-4 Y.** The overlap-volume potential is soft at p = 1e-4 Y
