@@ -195,6 +195,12 @@ def load(folder: Path) -> list[dict]:
                       "yield_step", "contraction_stress_ratio", "contraction_step", "outcome"):
                 if k in d and r.get(k) in (None, ""):
                     r[k] = d[k]
+        # a stress ratio at the reversal of an oscillatory path is sin(π) times the amplitude,
+        # ~1e-19, not a stress: print it as 0
+        for k in ("yield_stress_ratio", "nonaffine_event_stress_ratio", "contraction_stress_ratio"):
+            x = _num(r.get(k))
+            if not math.isnan(x) and abs(x) < 1e-12:
+                r[k] = 0.0
     return rows
 
 
