@@ -130,6 +130,63 @@ def test_rerun_skips_done_points_and_reruns_a_deleted_one(swept, client, tmp_pat
     assert len(table) == 4 and list(table["status"]) == ["converged"] * 4
 
 
+def test_only_runs_the_selected_points_and_the_summary_lists_all(swept, client, tmp_path):
+    src, _ = swept
+    out = tmp_path / "runs"
+    table = granular.sweep.sweep(SMALL, out, client=client, only={"seed": [2]})
+    _, points = load_sweep(SMALL)
+    chosen = [p.name for p in points if p.params["seed"] == 2]
+    assert len(chosen) == 2 and sorted(table.attrs["ran"]) == sorted(chosen)
+    assert sorted(f.stem for f in out.glob("*.h5")) == sorted(chosen)
+    assert len(table) == 4
+    status = dict(zip(table["name"], table["status"]))
+    assert all(status[n] == ("converged" if n in chosen else "missing") for n in status)
+    for n in chosen:                                    # the same bits as the full sweep's point
+        _same_state(out / f"{n}.h5", src / f"{n}.h5")
+    # a second call with the other seed runs only what is left; the first two are skipped
+    table = granular.sweep.sweep(SMALL, out, client=client, only={"seed": [1, 2]})
+    assert sorted(table.attrs["skipped"]) == sorted(chosen) and len(table.attrs["ran"]) == 2
+    assert list(table["status"]) == ["converged"] * 4
+
+
+def test_only_selects_by_every_condition_and_refuses_typos():
+    _, points = load_sweep(SMALL)
+    two = sweep_run.select(points, {"seed": [1]})
+    assert [p.params["seed"] for p in two] == [1, 1]
+    grains = points[0].params["grains"]                 # an object-valued parameter (mode "points")
+    one = sweep_run.select(points, {"seed": [1.0], "grains": [grains]})
+    assert [p.name for p in one] == [points[0].name]
+    assert sweep_run.select(points, None) == points and sweep_run.select(points, {}) == points
+    with pytest.raises(ValueError, match="--only sed: not a parameter"):
+        sweep_run.select(points, {"sed": [1]})
+    with pytest.raises(ValueError, match="--only seed=3: no point"):
+        sweep_run.select(points, {"seed": [3]})
+    with pytest.raises(ValueError, match="no point"):
+        sweep_run.select(points, {"seed": [True]})      # a bool is not the seed 1
+
+
+def test_cli_only(tmp_path):
+    from granular.sweep.cli import parse_only
+
+    assert parse_only(["seed=1,2", "grains.0.shape.s=0.5", "seed=3"]) == {
+        "seed": [1, 2, 3], "grains.0.shape.s": [0.5]}
+    assert parse_only(["cell=fixed"]) == {"cell": ["fixed"]}
+    path = SWEEPS / "octahedral_family.json"
+    _, points = load_sweep(path)
+    proc = run_cli("sweep", path, "--out", tmp_path / "runs", "--dry-run", "--json", "--only", "seed=1",
+                   check_rc=0, timeout=120)
+    data = json.loads(proc.stdout.strip().splitlines()[-1])
+    want = [p.name for p in points if p.params.get("seed") == 1]
+    assert 0 < len(want) < len(points)
+    assert [r["name"] for r in data["points"] if r["action"] == "run"] == want
+    assert all(r["action"] == "not selected" for r in data["points"] if r["name"] not in want)
+    assert data["to_run"] == len(want)
+    for bad, msg in ((["--only", "seed"], "expected PARAM=VALUE"), (["--only", "sed=1"], "not a parameter"),
+                     (["--only", "seed=99"], "no point of the sweep")):
+        proc = run_cli("sweep", path, "--out", tmp_path / "runs", "--dry-run", *bad, timeout=120)
+        assert proc.returncode == 2 and msg in proc.stderr and "Traceback" not in proc.stderr, proc.stderr
+
+
 def test_table_without_pandas_is_a_list_of_dicts(swept, monkeypatch, tmp_path):
     src, _ = swept
     out = tmp_path / "runs"

@@ -32,11 +32,11 @@ def sweep(spec, out, client=None, **kwargs):
     return _sweep(spec, out, client=client, **kwargs)
 
 
-def plan(spec, out):
+def plan(spec, out, only=None):
     """Points, their status on disk and estimated cost (see :func:`granular.sweep.run.plan`)."""
     from .run import plan as _plan
 
-    return _plan(spec, out)
+    return _plan(spec, out, only=only)
 
 
 def summary_table(spec, out, write: bool = True):

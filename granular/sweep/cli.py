@@ -4,8 +4,8 @@
 module imports nothing heavy: Dask loads inside the handler, and only when
 there are points to run.
 
-Exit codes: 0 every point converged (or, with ``--dry-run``, the sweep is
-valid); 1 some point did not converge or failed; 2 bad input (spec, folder,
+Exit codes: 0 every point converged (with ``--only``, every selected point; with
+``--dry-run``, the sweep is valid); 1 some point did not converge or failed; 2 bad input (spec, folder,
 arguments, an unreachable scheduler).
 """
 from __future__ import annotations
@@ -31,6 +31,11 @@ def register(sub) -> None:
                    help="LocalCluster worker processes (default: one per core, single-threaded)")
     s.add_argument("--retries", type=int, metavar="K", help="times Dask retries a point that raised "
                    "(default: the spec's 'retries', 2)")
+    s.add_argument("--only", action="append", metavar="PARAM=VALUE[,VALUE…]", default=[],
+                   help="run only the points whose varied parameter PARAM (a dotted path of the "
+                        "sweep's axes, e.g. seed or grains.0.shape.s) has one of these values (JSON); "
+                        "repeat for several parameters (all must match); the summary still lists "
+                        "every point")
     s.add_argument("--dry-run", action="store_true", help="list the points, what would run and an "
                    "estimated cost; run nothing")
     s.add_argument("--summary-only", action="store_true",
@@ -83,6 +88,26 @@ def _varied(points) -> list[str]:
     return cols
 
 
+def parse_only(items) -> dict:
+    """``["seed=1,2", "grains.0.shape.s=0.5"]`` → ``{"seed": [1, 2], "grains.0.shape.s": [0.5]}``;
+    each value is read as JSON (a bare word as a string)."""
+    only: dict = {}
+    for item in items or []:
+        key, sep, vals = item.partition("=")
+        key = key.strip()
+        if not sep or not key or not vals.strip():
+            raise ValueError(f"--only {item!r}: expected PARAM=VALUE[,VALUE…], e.g. seed=1")
+        values = []
+        for v in vals.split(","):
+            v = v.strip()
+            try:
+                values.append(json.loads(v))
+            except ValueError:
+                values.append(v)
+        only.setdefault(key, []).extend(values)
+    return only
+
+
 def cmd_sweep(args) -> int:
     from . import run as sweep_run
     from .spec import load_sweep
@@ -94,10 +119,12 @@ def cmd_sweep(args) -> int:
     if args.scheduler and args.workers:
         raise ValueError("--workers: sizes a LocalCluster; with --scheduler the cluster is yours to size")
     _, points = load_sweep(args.spec)
+    only = parse_only(getattr(args, "only", None))
+    chosen = {p.name for p in sweep_run.select(points, only)}
 
     if args.dry_run:
-        rows = sweep_run.plan(args.spec, args.out)
-        todo = [r for r in rows if r["action"] != "skip"]
+        rows = sweep_run.plan(args.spec, args.out, only=only)
+        todo = [r for r in rows if r["action"] not in ("skip", "not selected")]
         cpu = sum(r["estimated_s"] for r in todo)
         workers = args.workers or (None if args.scheduler else _cpu_count())
         c = sweep_run.COST_PER_GRAIN_S
@@ -112,8 +139,10 @@ def cmd_sweep(args) -> int:
         cols = ["point", "name", *_varied(points), "n_grains", "status", "action", "estimated_s"]
         _print_rows(rows, cols)
         wall = f", ≈ {cpu / workers:.3g} s on {workers} workers" if workers else ""
-        print(f"{len(rows)} points, {len(todo)} to run ({len(rows) - len(todo)} done): estimated "
-              f"{cpu:.3g} CPU-s{wall}")
+        n_done = sum(r["action"] == "skip" for r in rows)
+        n_out = sum(r["action"] == "not selected" for r in rows)
+        print(f"{len(rows)} points, {len(todo)} to run ({n_done} done"
+              + (f", {n_out} not selected" if n_out else "") + f"): estimated {cpu:.3g} CPU-s{wall}")
         print(note)
         return 0
 
@@ -122,15 +151,19 @@ def cmd_sweep(args) -> int:
     else:
         try:
             table = sweep_run.sweep(args.spec, args.out, scheduler=args.scheduler, workers=args.workers,
-                                    retries=args.retries, progress=not args.quiet)
+                                    retries=args.retries, progress=not args.quiet, only=only)
         except OSError as exc:  # e.g. the scheduler cannot be reached
             raise OSError(f"sweep: {exc}") from None
     rows = _records(table)
     attrs = dict(getattr(table, "attrs", {}) or {})
     n_ok = sum(r["status"] == "converged" for r in rows)
+    # the exit code judges the points asked for: all of them, or those --only selects
+    n_asked = sum(r["name"] in chosen for r in rows)
+    n_ok_asked = sum(r["status"] == "converged" and r["name"] in chosen for r in rows)
     out_csv = os.path.join(args.out, "summary.csv")
     if args.json:
-        print(json.dumps({"points": rows, "converged": n_ok, "total": len(rows),
+        print(json.dumps({"points": rows, "converged": n_ok, "total": len(rows), "selected": n_asked,
+                          "selected_converged": n_ok_asked,
                           **{k: attrs.get(k) for k in ("ran", "resumed", "skipped", "failed")},
                           "summary": out_csv}, default=str))
     else:
@@ -140,7 +173,8 @@ def cmd_sweep(args) -> int:
         ran = len(attrs.get("ran", [])) + len(attrs.get("resumed", []))
         extra = (f"; this call ran {ran}, resumed {len(attrs.get('resumed', []))}, skipped "
                  f"{len(attrs.get('skipped', []))}" if attrs else "")
-        print(f"{n_ok}/{len(rows)} points converged{extra} → {out_csv}")
+        sel = f" ({n_ok_asked}/{n_asked} of those selected)" if n_asked < len(rows) else ""
+        print(f"{n_ok}/{len(rows)} points converged{sel}{extra} → {out_csv}")
         for name, msg in (attrs.get("failed") or {}).items():
             print(f"granular: point {name} failed: {msg}", file=sys.stderr)
-    return 0 if n_ok == len(rows) else 1
+    return 0 if n_ok_asked == n_asked else 1

@@ -180,15 +180,48 @@ def _param_value(v: Any):
     return v
 
 
-def plan(spec, out) -> list[dict]:
-    """Every point with its status on disk, the action a sweep takes and its estimated cost."""
+def _same_value(a, b) -> bool:
+    if isinstance(a, bool) or isinstance(b, bool):
+        return a is b
+    if isinstance(a, (int, float)) and isinstance(b, (int, float)):
+        return float(a) == float(b)
+    return json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)
+
+
+def select(points: list[Point], only: dict | None) -> list[Point]:
+    """The points whose parameters take one of the listed values for every key of ``only``.
+
+    ``only`` maps a varied parameter (its dotted path, as in the sweep's axes or points) to a
+    list of values; ``None`` or ``{}`` selects every point.  A key that the sweep does not vary,
+    or a value that no point has, is an error naming it (a typo would otherwise select nothing).
+    """
+    if not only:
+        return list(points)
+    varied = {k for p in points for k in p.params}
+    for key, values in only.items():
+        if key not in varied:
+            raise ValueError(f"--only {key}: not a parameter this sweep varies "
+                             f"({', '.join(sorted(varied)) or 'none'})")
+        for v in values:
+            if not any(key in p.params and _same_value(p.params[key], v) for p in points):
+                raise ValueError(f"--only {key}={json.dumps(v)}: no point of the sweep has this value")
+    return [p for p in points
+            if all(key in p.params and any(_same_value(p.params[key], v) for v in values)
+                   for key, values in only.items())]
+
+
+def plan(spec, out, only: dict | None = None) -> list[dict]:
+    """Every point with its status on disk, the action a sweep takes and its estimated cost
+    (``"not selected"`` for a point that ``only`` leaves out, see :func:`select`)."""
     _, points = load_sweep(spec)
+    chosen = {p.name for p in select(points, only)}
     out = Path(out)
     rows = []
     for p in points:
         st = point_status(out / p.file, p.spec)
+        action = ACTIONS.get(st, "error") if p.name in chosen else "not selected"
         rows.append({"point": p.index, "name": p.name, **{k: _param_value(v) for k, v in p.params.items()},
-                     "n_grains": p.spec.n_grains, "status": st, "action": ACTIONS.get(st, "error"),
+                     "n_grains": p.spec.n_grains, "status": st, "action": action,
                      "estimated_s": estimate_cost(p.spec)})
     return rows
 
@@ -399,7 +432,7 @@ def _running(client, keys: set) -> int | None:
 
 # --------------------------------------------------------------------------- the sweep
 def sweep(spec, out, client=None, *, scheduler: str | None = None, workers: int | None = None,
-          progress: bool = False, retries: int | None = None):
+          progress: bool = False, retries: int | None = None, only: dict | None = None):
     """Run every point of a sweep that is not already done, then rebuild the summary.
 
     Parameters
@@ -416,6 +449,9 @@ def sweep(spec, out, client=None, *, scheduler: str | None = None, workers: int 
         Show a progress display on stderr.
     retries : int, optional
         Times Dask retries a point that raised (default: the spec's ``retries``).
+    only : dict, optional
+        Run only the points this selects (:func:`select`: dotted path → list of values);
+        the summary still lists every point, the others with their status on disk.
 
     Returns
     -------
@@ -428,6 +464,7 @@ def sweep(spec, out, client=None, *, scheduler: str | None = None, workers: int 
     from ..io.hdf5 import RunFileError, check_writable
 
     sweep_spec, points = load_sweep(spec)
+    chosen = {p.name for p in select(points, only)}
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise RunFileError(f"{out}: is not a folder")
@@ -442,9 +479,10 @@ def sweep(spec, out, client=None, *, scheduler: str | None = None, workers: int 
         raise RunFileError(f"{len(bad)} file{'s' * (len(bad) > 1)} in {out} hold a run of a different "
                            f"spec than the sweep's point of that name ({names}); use another --out "
                            "or remove them")
-    todo = [p for p in points if status[p.name] != "done"]
+    todo = [p for p in points if status[p.name] != "done" and p.name in chosen]
     report = {"ran": [], "resumed": [], "skipped": [p.name for p in points if status[p.name] == "done"],
-              "failed": {}, "wall_s": {}, "cpu_s": {}}
+              "failed": {}, "wall_s": {}, "cpu_s": {},
+              "selected": [p.name for p in points if p.name in chosen]}
     retries = sweep_spec.retries if retries is None else int(retries)
     if todo:
         with _client(client, scheduler, workers) as c:
