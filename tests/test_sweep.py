@@ -163,6 +163,13 @@ def test_only_selects_by_every_condition_and_refuses_typos():
         sweep_run.select(points, {"seed": [3]})
     with pytest.raises(ValueError, match="no point"):
         sweep_run.select(points, {"seed": [True]})      # a bool is not the seed 1
+    other = points[2].params["grains"]
+    assert other != grains
+    with pytest.raises(ValueError, match="no point has all of these values"):
+        sweep_run.select([p for p in points if p.params["seed"] == 1 and p.params["grains"] == grains]
+                         + [p for p in points if p.params["seed"] == 2 and p.params["grains"] == other],
+                         {"seed": [2], "grains": [grains]})   # each value exists, never together
+    assert [p.params["seed"] for p in sweep_run.select(points, {"seed": 2})] == [2, 2]   # one value
 
 
 def test_cli_only(tmp_path):
@@ -171,6 +178,12 @@ def test_cli_only(tmp_path):
     assert parse_only(["seed=1,2", "grains.0.shape.s=0.5", "seed=3"]) == {
         "seed": [1, 2, 3], "grains.0.shape.s": [0.5]}
     assert parse_only(["cell=fixed"]) == {"cell": ["fixed"]}
+    # JSON values may hold commas: lists and objects are read whole
+    assert parse_only(['x=[1,2], 3', 'g={"kind": "octahedral", "s": 0.5},{"kind": "cube"}']) == {
+        "x": [[1, 2], 3], "g": [{"kind": "octahedral", "s": 0.5}, {"kind": "cube"}]}
+    for bad in ("seed=1,", "seed=,1", "seed"):
+        with pytest.raises(ValueError, match="--only"):
+            parse_only([bad])
     path = SWEEPS / "octahedral_family.json"
     _, points = load_sweep(path)
     proc = run_cli("sweep", path, "--out", tmp_path / "runs", "--dry-run", "--json", "--only", "seed=1",

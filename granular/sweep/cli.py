@@ -97,15 +97,34 @@ def parse_only(items) -> dict:
         key = key.strip()
         if not sep or not key or not vals.strip():
             raise ValueError(f"--only {item!r}: expected PARAM=VALUE[,VALUE…], e.g. seed=1")
-        values = []
-        for v in vals.split(","):
-            v = v.strip()
-            try:
-                values.append(json.loads(v))
-            except ValueError:
-                values.append(v)
-        only.setdefault(key, []).extend(values)
+        only.setdefault(key, []).extend(_values(vals, item))
     return only
+
+
+def _values(text: str, item: str) -> list:
+    """Comma-separated values, each JSON (so a list or an object may hold commas) or else a bare
+    word up to the next comma."""
+    dec = json.JSONDecoder()
+    values, i, n = [], 0, len(text)
+    while True:
+        while i < n and text[i].isspace():
+            i += 1
+        try:
+            v, j = dec.raw_decode(text, i)
+            while j < n and text[j].isspace():
+                j += 1
+            if j < n and text[j] != ",":
+                raise ValueError
+        except ValueError:
+            j = text.find(",", i)
+            j = n if j < 0 else j
+            v = text[i:j].strip()
+            if not v:
+                raise ValueError(f"--only {item!r}: an empty value") from None
+        values.append(v)
+        if j >= n:
+            return values
+        i = j + 1
 
 
 def cmd_sweep(args) -> int:
@@ -119,7 +138,7 @@ def cmd_sweep(args) -> int:
     if args.scheduler and args.workers:
         raise ValueError("--workers: sizes a LocalCluster; with --scheduler the cluster is yours to size")
     _, points = load_sweep(args.spec)
-    only = parse_only(getattr(args, "only", None))
+    only = parse_only(args.only)
     chosen = {p.name for p in sweep_run.select(points, only)}
 
     if args.dry_run:
@@ -133,7 +152,7 @@ def cmd_sweep(args) -> int:
                 "core; an order of magnitude: pressure, tolerance and seed move it by ×2–3")
         if args.json:
             print(json.dumps({"points": [{k: _clean(v) for k, v in r.items()} for r in rows],
-                              "to_run": len(todo), "estimated_cpu_s": cpu, "workers": workers,
+                              "selected": len(chosen), "to_run": len(todo), "estimated_cpu_s": cpu, "workers": workers,
                               "estimated_wall_s": cpu / workers if workers else None, "note": note}))
             return 0
         cols = ["point", "name", *_varied(points), "n_grains", "status", "action", "estimated_s"]

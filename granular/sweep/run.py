@@ -23,7 +23,7 @@ from typing import Any
 
 from .spec import Point, load_sweep
 
-__all__ = ["sweep", "plan", "summary_table", "point_status", "run_point", "estimate_cost",
+__all__ = ["select", "sweep", "plan", "summary_table", "point_status", "run_point", "estimate_cost",
            "local_cluster", "WORKER_ENV", "COST_PER_GRAIN_S"]
 
 #: Environment of LocalCluster workers: one thread per worker process, for numba
@@ -181,22 +181,30 @@ def _param_value(v: Any):
 
 
 def _same_value(a, b) -> bool:
+    """``a`` and ``b`` are the same parameter value: numbers by value (1 is 1.0, a bool is not
+    a number), objects and lists element by element, anything else by equality."""
     if isinstance(a, bool) or isinstance(b, bool):
         return a is b
     if isinstance(a, (int, float)) and isinstance(b, (int, float)):
-        return float(a) == float(b)
-    return json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)
+        return a == b
+    if isinstance(a, dict) and isinstance(b, dict):
+        return a.keys() == b.keys() and all(_same_value(a[k], b[k]) for k in a)
+    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
+        return len(a) == len(b) and all(_same_value(x, y) for x, y in zip(a, b))
+    return type(a) is type(b) and a == b
 
 
 def select(points: list[Point], only: dict | None) -> list[Point]:
     """The points whose parameters take one of the listed values for every key of ``only``.
 
     ``only`` maps a varied parameter (its dotted path, as in the sweep's axes or points) to a
-    list of values; ``None`` or ``{}`` selects every point.  A key that the sweep does not vary,
-    or a value that no point has, is an error naming it (a typo would otherwise select nothing).
+    list of values (a single value is a list of one); ``None`` or ``{}`` selects every point.  A
+    key that the sweep does not vary, a value that no point has, or conditions that no point
+    meets together are errors naming them (a typo would otherwise select nothing).
     """
     if not only:
         return list(points)
+    only = {k: (list(v) if isinstance(v, (list, tuple)) else [v]) for k, v in only.items()}
     varied = {k for p in points for k in p.params}
     for key, values in only.items():
         if key not in varied:
@@ -205,9 +213,13 @@ def select(points: list[Point], only: dict | None) -> list[Point]:
         for v in values:
             if not any(key in p.params and _same_value(p.params[key], v) for p in points):
                 raise ValueError(f"--only {key}={json.dumps(v)}: no point of the sweep has this value")
-    return [p for p in points
-            if all(key in p.params and any(_same_value(p.params[key], v) for v in values)
-                   for key, values in only.items())]
+    chosen = [p for p in points
+              if all(key in p.params and any(_same_value(p.params[key], v) for v in values)
+                     for key, values in only.items())]
+    if not chosen:
+        raise ValueError("--only " + " ".join(f"{k}={','.join(json.dumps(v) for v in vs)}" for k, vs in only.items())
+                         + ": no point has all of these values")
+    return chosen
 
 
 def plan(spec, out, only: dict | None = None) -> list[dict]:
@@ -219,7 +231,8 @@ def plan(spec, out, only: dict | None = None) -> list[dict]:
     rows = []
     for p in points:
         st = point_status(out / p.file, p.spec)
-        action = ACTIONS.get(st, "error") if p.name in chosen else "not selected"
+        # a mismatched file refuses the whole sweep, selected or not: the plan says so
+        action = ACTIONS.get(st, "error") if p.name in chosen or st == "mismatch" else "not selected"
         rows.append({"point": p.index, "name": p.name, **{k: _param_value(v) for k, v in p.params.items()},
                      "n_grains": p.spec.n_grains, "status": st, "action": action,
                      "estimated_s": estimate_cost(p.spec)})
@@ -451,7 +464,8 @@ def sweep(spec, out, client=None, *, scheduler: str | None = None, workers: int 
         Times Dask retries a point that raised (default: the spec's ``retries``).
     only : dict, optional
         Run only the points this selects (:func:`select`: dotted path → list of values);
-        the summary still lists every point, the others with their status on disk.
+        the summary still lists every point, the others with their status on disk, and
+        ``.attrs["selected"]`` names the selected points.
 
     Returns
     -------
