@@ -81,13 +81,6 @@ def _print_rows(rows, columns):
         print("  ".join(_fmt(r.get(c)).ljust(widths[c]) for c in columns))
 
 
-def _varied(points) -> list[str]:
-    cols: list[str] = []
-    for p in points:
-        cols += [k for k in p.params if k not in cols]
-    return cols
-
-
 def parse_only(items) -> dict:
     """``["seed=1,2", "grains.0.shape.s=0.5"]`` → ``{"seed": [1, 2], "grains.0.shape.s": [0.5]}``;
     each value is read as JSON (a bare word as a string)."""
@@ -155,7 +148,7 @@ def cmd_sweep(args) -> int:
                               "selected": len(chosen), "to_run": len(todo), "estimated_cpu_s": cpu, "workers": workers,
                               "estimated_wall_s": cpu / workers if workers else None, "note": note}))
             return 0
-        cols = ["point", "name", *_varied(points), "n_grains", "status", "action", "estimated_s"]
+        cols = ["point", "name", *sweep_run.varied(points), "n_grains", "status", "action", "estimated_s"]
         _print_rows(rows, cols)
         wall = f", ≈ {cpu / workers:.3g} s on {workers} workers" if workers else ""
         n_done = sum(r["action"] == "skip" for r in rows)
@@ -186,7 +179,7 @@ def cmd_sweep(args) -> int:
                           **{k: attrs.get(k) for k in ("ran", "resumed", "skipped", "failed")},
                           "summary": out_csv}, default=str))
     else:
-        cols = ["point", "name", *_varied(points), "status", "density", "pressure_ratio", "iterations",
+        cols = ["point", "name", *sweep_run.varied(points), "status", "density", "pressure_ratio", "iterations",
                 "wall_time_s"]
         _print_rows(rows, [c for c in cols if any(c in r for r in rows)])
         ran = len(attrs.get("ran", [])) + len(attrs.get("resumed", []))

@@ -180,6 +180,14 @@ def _param_value(v: Any):
     return v
 
 
+def varied(points: list[Point]) -> list[str]:
+    """The parameters the sweep varies (dotted paths), in the order the points first name them."""
+    cols: list[str] = []
+    for p in points:
+        cols += [k for k in p.params if k not in cols]
+    return cols
+
+
 def _same_value(a, b) -> bool:
     """``a`` and ``b`` are the same parameter value: numbers by value (1 is 1.0, a bool is not
     a number), objects and lists element by element, anything else by equality."""
@@ -205,11 +213,11 @@ def select(points: list[Point], only: dict | None) -> list[Point]:
     if not only:
         return list(points)
     only = {k: (list(v) if isinstance(v, (list, tuple)) else [v]) for k, v in only.items()}
-    varied = {k for p in points for k in p.params}
+    names = varied(points)
     for key, values in only.items():
-        if key not in varied:
+        if key not in names:
             raise ValueError(f"--only {key}: not a parameter this sweep varies "
-                             f"({', '.join(sorted(varied)) or 'none'})")
+                             f"({', '.join(sorted(names)) or 'none'})")
         for v in values:
             if not any(key in p.params and _same_value(p.params[key], v) for p in points):
                 raise ValueError(f"--only {key}={json.dumps(v)}: no point of the sweep has this value")
