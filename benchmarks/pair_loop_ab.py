@@ -83,6 +83,9 @@ def main():
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--rounds", type=int, default=7)
     ap.add_argument("--repeats", type=int, default=20)
+    ap.add_argument("--sums-only", action="store_true",
+                    help="per_pair=False, as an evaluation calls the loops (the default, per_pair=True, "
+                         "also fills the per-pair volumes and forces, as the contact analysis does)")
     args = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         base = _base_clip(args.base.resolve(), Path(tmp))
@@ -91,9 +94,10 @@ def main():
         for token in args.states:
             shape, n = token.split(":")
             a, (res, status) = _args_of(shape, int(n))
+            pp = not args.sums_only
             loops = {
-                "1 thread": (lambda m: (lambda: m.overlap_pair_loop(*a, True)), 1),
-                f"{args.threads} threads": (lambda m: (lambda: m.overlap_pair_loop_parallel(*a, res, status, True)),
+                "1 thread": (lambda m: (lambda: m.overlap_pair_loop(*a, pp)), 1),
+                f"{args.threads} threads": (lambda m: (lambda: m.overlap_pair_loop_parallel(*a, res, status, pp)),
                                             args.threads),
             }
             for name, (make, nt) in loops.items():

@@ -51,6 +51,7 @@ from __future__ import annotations
 import numpy as np
 
 from .._numba import jit, prange
+from .borrow import borrow
 from .pairs import add_pair, add_pair_torques
 from .rotation import quat_to_matrix
 
@@ -934,6 +935,113 @@ def pair_clip_results(voff, foff, offsets, goff, gvmap, gnbr, gflab, sp_radius, 
 
 
 @jit
+def _serial_narrow_phase(voff, foff, offsets, goff, gvmap, gnbr, gflab, sp_volume, sp_radius, species,
+                         positions, cell, pair_i, pair_j, pair_shift, modulus, per_pair, rv, rn, rin,
+                         pos, nbr, flab, sd, idx, pdb, key, order, res, cand, dvec,
+                         forces, torques, virial, pair_volume, pair_force, stiffness):
+    """The pair loop of :func:`overlap_pair_loop` on the buffers it allocated: writes the
+    forces, torques, virial, per-pair results and stiffness, returns ``(energy, contacts,
+    force sum, bulk stiffness, overflows)``.  Every array is the caller's, so the loop works
+    on borrowed views (:mod:`granular.kernels.borrow`: no reference counting per pair)."""
+    voff = borrow(voff)
+    foff = borrow(foff)
+    offsets = borrow(offsets)
+    goff = borrow(goff)
+    gvmap = borrow(gvmap)
+    gnbr = borrow(gnbr)
+    gflab = borrow(gflab)
+    sp_volume = borrow(sp_volume)
+    sp_radius = borrow(sp_radius)
+    species = borrow(species)
+    positions = borrow(positions)
+    cell = borrow(cell)
+    pair_i = borrow(pair_i)
+    pair_j = borrow(pair_j)
+    pair_shift = borrow(pair_shift)
+    rv = borrow(rv)
+    rn = borrow(rn)
+    rin = borrow(rin)
+    pos = borrow(pos)
+    nbr = borrow(nbr)
+    flab = borrow(flab)
+    sd = borrow(sd)
+    idx = borrow(idx)
+    pdb = borrow(pdb)
+    key = borrow(key)
+    order = borrow(order)
+    res = borrow(res)
+    cand = borrow(cand)
+    dvec = borrow(dvec)
+    forces = borrow(forces)
+    torques = borrow(torques)
+    virial = borrow(virial)
+    pair_volume = borrow(pair_volume)
+    pair_force = borrow(pair_force)
+    stiffness = borrow(stiffness)
+    m = pair_i.shape[0]
+    energy = 0.0
+    ncont = 0
+    fsum = 0.0
+    bulk = 0.0
+    nover = 0
+    # blocks of PAIR_CHUNK pairs: the bounding spheres of a block first, then the rest of
+    # the narrow phase of the pairs that pass, in pair order
+    for k0 in range(0, m, PAIR_CHUNK):
+        nc = _bounding_sphere_pass(k0, min(m, k0 + PAIR_CHUNK), sp_radius, species, positions, cell,
+                                   pair_i, pair_j, pair_shift, cand, dvec)
+        nc = _centroid_line_pass(nc, rv, voff, species, pair_i, pair_j, cand, dvec)
+        for ic in range(nc):
+            k = cand[ic]
+            i = pair_i[k]
+            j = pair_j[k]
+            si = species[i]
+            sj = species[j]
+            dx = dvec[ic, 0]
+            dy = dvec[ic, 1]
+            dz = dvec[ic, 2]
+            nord = separating_test(rv, rn, offsets,
+                                   i, voff[si + 1] - voff[si], foff[si], foff[si + 1] - foff[si],
+                                   sp_radius[si], rin[si],
+                                   j, voff[sj + 1] - voff[sj], foff[sj], foff[sj + 1] - foff[sj],
+                                   sp_radius[sj], rin[sj],
+                                   dx, dy, dz, pdb, key, order)
+            if nord < 0:
+                continue
+            st = clip_reduce(rv, i, voff[si + 1] - voff[si], gvmap, gnbr, gflab, goff[si], goff[si + 1] - goff[si], rn, j, pdb, order, nord,
+                             dx, dy, dz, pos, nbr, flab, sd, idx, res)
+            if st != 0:
+                nover += 1
+                continue
+            vol = res[0]
+            if not vol > 0.0:
+                continue
+            vp = 0.5 * (sp_volume[si] + sp_volume[sj])
+            energy += 0.25 * modulus * vol * vol / vp
+            c = 0.5 * modulus * vol / vp
+            # force on B (= j) is −c ∂V/∂t_B; on A (= i) the opposite
+            fx = -c * res[1]
+            fy = -c * res[2]
+            fz = -c * res[3]
+            add_pair(forces, virial, i, j, fx, fy, fz, dx, dy, dz)
+            # torques −c ∂V/∂ω about each centroid (x − c·r and x + (−c)·r are the same IEEE number)
+            add_pair_torques(torques, i, j, -c * res[7], -c * res[8], -c * res[9],
+                             -c * res[10], -c * res[11], -c * res[12])
+            if per_pair:
+                pair_volume[k] = vol
+                pair_force[k, 0] = fx
+                pair_force[k, 1] = fy
+                pair_force[k, 2] = fz
+            ncont += 1
+            fsum += np.sqrt(fx * fx + fy * fy + fz * fz)
+            # Gauss-Newton normal stiffness ½ Y |∂V/∂t|² / V_p (for the preconditioner only)
+            kc = 0.5 * modulus * (res[1] * res[1] + res[2] * res[2] + res[3] * res[3]) / vp
+            stiffness[i] += kc
+            stiffness[j] += kc
+            bulk += kc * (dx * dx + dy * dy + dz * dz)
+    return energy, ncont, fsum, bulk, nover
+
+
+@jit
 def overlap_pair_loop(voff, verts, foff, normals, offsets, goff, gvmap, gnbr, gflab,
                       sp_volume, sp_radius, species, positions, orientations, cell,
                       pair_i, pair_j, pair_shift, modulus, per_pair=True):
@@ -1017,67 +1125,12 @@ def overlap_pair_loop(voff, verts, foff, normals, offsets, goff, gvmap, gnbr, gf
     pair_volume = np.zeros(mp)
     pair_force = np.zeros((mp, 3))
     stiffness = np.zeros(n)
-    energy = 0.0
-    ncont = 0
-    fsum = 0.0
-    bulk = 0.0
-    nover = 0
     cand = np.empty(PAIR_CHUNK, dtype=np.int64)
     dvec = np.empty((PAIR_CHUNK, 4))
-    # blocks of PAIR_CHUNK pairs: the bounding spheres of a block first, then the rest of
-    # the narrow phase of the pairs that pass, in pair order
-    for k0 in range(0, m, PAIR_CHUNK):
-        nc = _bounding_sphere_pass(k0, min(m, k0 + PAIR_CHUNK), sp_radius, species, positions, cell,
-                                   pair_i, pair_j, pair_shift, cand, dvec)
-        nc = _centroid_line_pass(nc, rv, voff, species, pair_i, pair_j, cand, dvec)
-        for ic in range(nc):
-            k = cand[ic]
-            i = pair_i[k]
-            j = pair_j[k]
-            si = species[i]
-            sj = species[j]
-            dx = dvec[ic, 0]
-            dy = dvec[ic, 1]
-            dz = dvec[ic, 2]
-            nord = separating_test(rv, rn, offsets,
-                                   i, voff[si + 1] - voff[si], foff[si], foff[si + 1] - foff[si],
-                                   sp_radius[si], rin[si],
-                                   j, voff[sj + 1] - voff[sj], foff[sj], foff[sj + 1] - foff[sj],
-                                   sp_radius[sj], rin[sj],
-                                   dx, dy, dz, pdb, key, order)
-            if nord < 0:
-                continue
-            st = clip_reduce(rv, i, voff[si + 1] - voff[si], gvmap, gnbr, gflab, goff[si], goff[si + 1] - goff[si], rn, j, pdb, order, nord,
-                             dx, dy, dz, pos, nbr, flab, sd, idx, res)
-            if st != 0:
-                nover += 1
-                continue
-            vol = res[0]
-            if not vol > 0.0:
-                continue
-            vp = 0.5 * (sp_volume[si] + sp_volume[sj])
-            energy += 0.25 * modulus * vol * vol / vp
-            c = 0.5 * modulus * vol / vp
-            # force on B (= j) is −c ∂V/∂t_B; on A (= i) the opposite
-            fx = -c * res[1]
-            fy = -c * res[2]
-            fz = -c * res[3]
-            add_pair(forces, virial, i, j, fx, fy, fz, dx, dy, dz)
-            # torques −c ∂V/∂ω about each centroid (x − c·r and x + (−c)·r are the same IEEE number)
-            add_pair_torques(torques, i, j, -c * res[7], -c * res[8], -c * res[9],
-                             -c * res[10], -c * res[11], -c * res[12])
-            if per_pair:
-                pair_volume[k] = vol
-                pair_force[k, 0] = fx
-                pair_force[k, 1] = fy
-                pair_force[k, 2] = fz
-            ncont += 1
-            fsum += np.sqrt(fx * fx + fy * fy + fz * fz)
-            # Gauss-Newton normal stiffness ½ Y |∂V/∂t|² / V_p (for the preconditioner only)
-            kc = 0.5 * modulus * (res[1] * res[1] + res[2] * res[2] + res[3] * res[3]) / vp
-            stiffness[i] += kc
-            stiffness[j] += kc
-            bulk += kc * (dx * dx + dy * dy + dz * dz)
+    energy, ncont, fsum, bulk, nover = _serial_narrow_phase(
+        voff, foff, offsets, goff, gvmap, gnbr, gflab, sp_volume, sp_radius, species, positions, cell,
+        pair_i, pair_j, pair_shift, modulus, per_pair, rv, rn, rin, pos, nbr, flab, sd, idx, pdb, key,
+        order, res, cand, dvec, forces, torques, virial, pair_volume, pair_force, stiffness)
     return energy, forces, torques, virial, ncont, fsum, pair_volume, pair_force, nover, stiffness, bulk
 
 
