@@ -55,13 +55,74 @@ def jit(func=None, *, inline: bool = False, cache: bool = True, parallel: bool =
 def _compile(func, opts: dict):
     """``numba.njit(**opts)(func)``; where the compiled code cannot be cached (a read-only
     install and no writable home or ``NUMBA_CACHE_DIR``: numba finds no cache locator), the
-    kernel is compiled without a cache instead of stopping the run (issue #17)."""
+    kernel is compiled without a cache instead of stopping the run (issue #17).  A cached
+    kernel's cache is :class:`_KernelCache` (stale callees)."""
     try:
-        return numba.njit(**opts)(func)
+        disp = numba.njit(**opts)(func)
     except RuntimeError as exc:
         if not opts.get("cache") or "no locator available" not in str(exc):
             raise
         return numba.njit(**{**opts, "cache": False})(func)
+    if opts.get("cache") and _KernelCache is not None:
+        disp._cache = _KernelCache(disp.py_func)
+    return disp
+
+
+def _kernel_sources() -> list[str]:
+    """The sources whose compiled code a kernel may contain: every module of
+    ``granular.kernels`` (where the kernels that others call live), ``granular.geometry`` and
+    this module."""
+    import os
+
+    root = os.path.dirname(os.path.abspath(__file__))
+    kdir = os.path.join(root, "kernels")
+    names = sorted(f for f in os.listdir(kdir) if f.endswith(".py"))
+    return [os.path.join(kdir, f) for f in names] + [os.path.join(root, "geometry.py"), os.path.abspath(__file__)]
+
+
+_SOURCES_STAMP = None
+
+
+def kernel_sources_stamp() -> tuple:
+    """``(name, mtime, size)`` of every file of :func:`_kernel_sources`, read once per process."""
+    global _SOURCES_STAMP
+    if _SOURCES_STAMP is None:
+        import os
+
+        stamp = []
+        for path in _kernel_sources():
+            try:
+                st = os.stat(path)
+            except OSError:
+                continue
+            stamp.append((os.path.basename(path), st.st_mtime, st.st_size))
+        _SOURCES_STAMP = tuple(stamp)
+    return _SOURCES_STAMP
+
+
+try:
+    from numba.core.caching import FunctionCache as _FunctionCache
+    from numba.core.caching import IndexDataCacheFile as _IndexDataCacheFile
+except ImportError:  # another numba layout: its own per-file cache
+    _KernelCache = None
+else:
+    class _KernelCache(_FunctionCache):
+        """numba's on-disk cache of one kernel, invalidated when any kernel source changes.
+
+        numba keys a cached kernel on its own source file only, but the code it stores has
+        the kernels it calls compiled in: after an edit of ``kernels/clip.py`` alone, the
+        compiled polyhedron step (``kernels/fused_poly.py``) would be loaded with the old
+        pair loop inside it.  Here the key is the kernel's file and the stamp of every kernel
+        source (:func:`kernel_sources_stamp`), so that any change to them recompiles every
+        kernel on its next call.  Only the cache's key changes: where and how the code is
+        stored stays numba's.
+        """
+
+        def __init__(self, py_func):
+            super().__init__(py_func)
+            self._cache_file = _IndexDataCacheFile(
+                cache_path=self._cache_path, filename_base=self._impl.filename_base,
+                source_stamp=(self._impl.locator.get_source_stamp(), kernel_sources_stamp()))
 
 
 #: Environment variable read by :func:`thread_count` (and so by ``granular run``).
