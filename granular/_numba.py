@@ -63,66 +63,79 @@ def _compile(func, opts: dict):
         if not opts.get("cache") or "no locator available" not in str(exc):
             raise
         return numba.njit(**{**opts, "cache": False})(func)
-    if opts.get("cache") and _KernelCache is not None:
-        disp._cache = _KernelCache(disp.py_func)
+    if opts.get("cache") and _KernelCache is not None and hasattr(disp, "_cache"):
+        # (no dispatcher under NUMBA_DISABLE_JIT=1; and numba's private cache API may move:
+        # then the kernel keeps numba's own cache)
+        try:
+            disp._cache = _KernelCache(disp.py_func)
+        except Exception:  # noqa: BLE001 - any failure leaves numba's cache in place
+            pass
     return disp
 
 
 def _kernel_sources() -> list[str]:
-    """The sources whose compiled code a kernel may contain: every module of
-    ``granular.kernels`` (where the kernels that others call live), ``granular.geometry`` and
-    this module."""
+    """The sources whose compiled code a kernel may contain: every module of the ``granular``
+    package (the kernels, and what they compile in, such as ``_fixedmath``'s functions)."""
     import os
 
     root = os.path.dirname(os.path.abspath(__file__))
-    kdir = os.path.join(root, "kernels")
-    names = sorted(f for f in os.listdir(kdir) if f.endswith(".py"))
-    return [os.path.join(kdir, f) for f in names] + [os.path.join(root, "geometry.py"), os.path.abspath(__file__)]
+    out = []
+    try:
+        for dirpath, dirnames, filenames in os.walk(root):
+            dirnames[:] = sorted(d for d in dirnames if d != "__pycache__")
+            out += [os.path.join(dirpath, f) for f in sorted(filenames) if f.endswith(".py")]
+    except OSError:  # e.g. imported from a zip: numba's own per-file stamp still applies
+        return []
+    return out
 
 
 _SOURCES_STAMP = None
 
 
 def kernel_sources_stamp() -> tuple:
-    """``(name, mtime, size)`` of every file of :func:`_kernel_sources`, read once per process."""
+    """``(path relative to the package, sha256 of the contents)`` of every file of
+    :func:`_kernel_sources`, read once per process.  Contents, not modification times, as numba's
+    own stamp does: a checkout that leaves a file as it was, or another install of the same
+    tree, keeps the cache."""
     global _SOURCES_STAMP
     if _SOURCES_STAMP is None:
+        import hashlib
         import os
 
+        root = os.path.dirname(os.path.abspath(__file__))
         stamp = []
         for path in _kernel_sources():
             try:
-                st = os.stat(path)
+                with open(path, "rb") as fh:
+                    digest = hashlib.sha256(fh.read()).hexdigest()
             except OSError:
                 continue
-            stamp.append((os.path.basename(path), st.st_mtime, st.st_size))
+            stamp.append((os.path.relpath(path, root), digest))
         _SOURCES_STAMP = tuple(stamp)
     return _SOURCES_STAMP
 
 
 try:
     from numba.core.caching import FunctionCache as _FunctionCache
-    from numba.core.caching import IndexDataCacheFile as _IndexDataCacheFile
 except ImportError:  # another numba layout: its own per-file cache
     _KernelCache = None
 else:
     class _KernelCache(_FunctionCache):
-        """numba's on-disk cache of one kernel, invalidated when any kernel source changes.
+        """numba's on-disk cache of one kernel, invalidated when any source of the package changes.
 
-        numba keys a cached kernel on its own source file only, but the code it stores has
-        the kernels it calls compiled in: after an edit of ``kernels/clip.py`` alone, the
-        compiled polyhedron step (``kernels/fused_poly.py``) would be loaded with the old
-        pair loop inside it.  Here the key is the kernel's file and the stamp of every kernel
-        source (:func:`kernel_sources_stamp`), so that any change to them recompiles every
-        kernel on its next call.  Only the cache's key changes: where and how the code is
-        stored stays numba's.
+        numba stamps a cached kernel's index with its own source file only, but the code it
+        stores has the kernels it calls compiled in: after an edit of ``kernels/clip.py`` alone,
+        the compiled polyhedron step (``kernels/fused_poly.py``) was loaded with the old pair
+        loop inside it.  Here the index's stamp is the kernel's file and the contents of every
+        module of the package (:func:`kernel_sources_stamp`), so that an edit of any of them
+        recompiles every kernel at its next call.  Only the stamp changes: where and how the
+        code is stored stays numba's.
         """
 
         def __init__(self, py_func):
             super().__init__(py_func)
-            self._cache_file = _IndexDataCacheFile(
-                cache_path=self._cache_path, filename_base=self._impl.filename_base,
-                source_stamp=(self._impl.locator.get_source_stamp(), kernel_sources_stamp()))
+            cache_file = self._cache_file
+            cache_file._source_stamp = (cache_file._source_stamp, kernel_sources_stamp())
 
 
 #: Environment variable read by :func:`thread_count` (and so by ``granular run``).

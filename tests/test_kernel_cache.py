@@ -2,9 +2,13 @@
 (granular._numba._KernelCache): a kernel that calls another is recompiled when the callee's
 file changes, instead of being loaded with the old callee compiled in."""
 import json
+import os
 import subprocess
 import sys
 import textwrap
+
+import pytest
+from numba.core.caching import NullCache
 
 from granular import _numba
 from granular.kernels import clip, fused_poly
@@ -30,12 +34,33 @@ def _probe(tmp_path, *extra):
 
 
 def test_every_kernel_cache_covers_the_kernel_sources():
-    names = {name for name, _, _ in _numba.kernel_sources_stamp()}
-    assert {"clip.py", "fused_poly.py", "pairs.py", "_numba.py", "geometry.py"} <= names
+    names = {name for name, _ in _numba.kernel_sources_stamp()}
+    assert {"kernels/clip.py", "kernels/fused_poly.py", "kernels/pairs.py", "_numba.py", "_fixedmath.py",
+            "geometry.py"} <= {n.replace(os.sep, "/") for n in names}
     for kernel in (clip.overlap_pair_loop, fused_poly.poly_evaluate):
+        if isinstance(kernel._cache, NullCache):
+            pytest.skip("numba cannot cache here (no writable cache location)")
         assert isinstance(kernel._cache, _numba._KernelCache)
         own, sources = kernel._cache._cache_file._source_stamp
         assert sources == _numba.kernel_sources_stamp()
+
+
+def test_the_stamp_follows_the_contents_of_the_sources(tmp_path, monkeypatch):
+    a, b = tmp_path / "a.py", tmp_path / "b.py"
+    a.write_text("x = 1\n")
+    b.write_text("y = 2\n")
+    monkeypatch.setattr(_numba, "_kernel_sources", lambda: [str(a), str(b)])
+
+    def stamp():
+        monkeypatch.setattr(_numba, "_SOURCES_STAMP", None)
+        return _numba.kernel_sources_stamp()
+
+    first = stamp()
+    assert len(first) == 2
+    os.utime(a, (1.0, 1.0))                 # touched, not changed: the same stamp
+    assert stamp() == first
+    b.write_text("y = 3\n")                # the same size, other contents
+    assert stamp() != first
 
 
 def test_a_changed_kernel_source_recompiles_a_kernel_of_another_file(tmp_path):

@@ -934,6 +934,8 @@ def pair_clip_results(voff, foff, offsets, goff, gvmap, gnbr, gflab, sp_radius, 
                     rv, rn, rin, res, status)
 
 
+# not inlined, on purpose: it borrows its arguments, which are valid because the caller holds
+# them until this call returns (granular.kernels.borrow)
 @jit
 def _serial_narrow_phase(voff, foff, offsets, goff, gvmap, gnbr, gflab, sp_volume, sp_radius, species,
                          positions, cell, pair_i, pair_j, pair_shift, modulus, per_pair, rv, rn, rin,
@@ -1057,7 +1059,9 @@ def overlap_pair_loop(voff, verts, foff, normals, offsets, goff, gvmap, gnbr, gf
     Parameters
     ----------
     voff, verts, foff, normals, offsets, goff, gvmap, gnbr, gflab
-        Species tables (:func:`pack_species`).
+        Species tables (:func:`pack_species`).  Every array argument except ``verts``,
+        ``normals`` and ``orientations`` must be C-contiguous (the loop borrows them; another
+        layout is refused when the kernel is compiled); the potential passes them so.
     sp_volume, sp_radius : (S,) float64
         Volume and circumradius of each species.  For a pair of species
         ``a, b`` the energy uses ``V_p = (V_a + V_b)/2`` (the mean volume).
