@@ -1,6 +1,6 @@
-"""The kernels' on-disk cache is keyed on every kernel source, not only the kernel's own file
-(granular._numba._KernelCache): a kernel that calls another is recompiled when the callee's
-file changes, instead of being loaded with the old callee compiled in."""
+"""The kernels' on-disk cache is stamped with the contents of every module of the package, not
+only the kernel's own file (granular._numba._KernelCache): a kernel that calls another is
+recompiled when the callee's file changes, instead of being loaded with the old callee compiled in."""
 import json
 import os
 import subprocess
@@ -17,7 +17,7 @@ PROBE = textwrap.dedent("""
     import json, os, sys
     import granular._numba as gn
     if len(sys.argv) > 2:
-        gn._SOURCES_STAMP = (("clip.py", 0.0, int(sys.argv[2])),)   # as if a kernel source changed
+        gn._SOURCES_STAMP = (("kernels/clip.py", "edited-" + sys.argv[2]),)   # as if a source changed
     sys.path.insert(0, os.path.dirname(sys.argv[1]))
     import probe_kern as mod
     mod.twice(3.0)
