@@ -56,6 +56,52 @@ def test_pair_loop_identical_for_one_and_two_threads():
     assert _bytes(two) == _bytes(serial)
 
 
+@two_threads
+def test_pair_loop_with_own_images_identical_for_one_and_two_threads():
+    """Grains that touch their own images (a cell thinner than a grain along x): a pair
+    ``i, i`` adds both of its terms to one grain, in the serial loop's order, and both loops
+    give the same bytes on 1 and 2 threads."""
+    rng = np.random.default_rng(11)
+    shapes = [create("cube"), create("tetrahedron")]
+    sp = clip.pack_species([clip.pack_shape(s) for s in shapes])
+    n = 24
+    cell = np.array([[0.8, 0.05, 0.0], [0.0, 5.0, 0.1], [0.0, 0.0, 5.0]])
+    frac = rng.uniform(0, 1, (n, 3))
+    pos = frac @ cell.T
+    ori = random_quaternions(rng, n)
+    species = rng.integers(0, 2, n).astype(np.int64)
+    rad = np.array([s.circumradius for s in shapes])
+    pi, pj, sh = [], [], []
+    for a in range(n):
+        for b in range(a, n):
+            for nx in (-2, -1, 0, 1, 2):
+                for ny in (-1, 0, 1):
+                    for nz in (-1, 0, 1):
+                        nv = (nx, ny, nz)
+                        if a == b and nv <= (0, 0, 0):
+                            continue                  # each image pair of a grain once
+                        d = pos[b] - pos[a] + cell @ np.array(nv, dtype=float)
+                        if d @ d < (rad[species[a]] + rad[species[b]]) ** 2:
+                            pi.append(a)
+                            pj.append(b)
+                            sh.append(nv)
+    pi, pj = np.array(pi, dtype=np.int64), np.array(pj, dtype=np.int64)
+    sh = np.array(sh, dtype=np.float64)
+    args = (sp["voff"], sp["verts"], sp["foff"], sp["normals"], sp["offsets"], sp["goff"], sp["gvmap"],
+            sp["gnbr"], sp["gflab"], np.array([s.volume for s in shapes]), rad, species, pos, ori, cell,
+            pi, pj, sh, 1.0)
+    serial = clip.overlap_pair_loop(*args)
+    own = (pi == pj) & (serial[6] > 0)
+    assert own.sum() >= n // 2 and ((pi != pj) & (serial[6] > 0)).sum() > n   # both kinds overlap
+    m = len(pi)
+    res = np.full((m, clip.PAIR_RESULT_SIZE), np.nan)
+    status = np.ones(m, dtype=np.int8)
+    link_parallel_kernels()
+    for nt in (1, 2):
+        with threads(nt):
+            assert _bytes(clip.overlap_pair_loop_parallel(*args, res, status)) == _bytes(serial)
+
+
 def test_pair_loop_matches_the_single_pair_kernel():
     """Each pair's volume and force from the parallel loop is bit for bit the single-pair clip's."""
     args, sp = _scene(n=120)
@@ -140,6 +186,10 @@ def test_culling_blocks_keep_every_pair_decision(m):
 def test_run_identical_for_one_and_two_threads(monkeypatch):
     """A whole jamming run of polyhedra: the final state is the same bytes on 1 and 2 threads."""
     from granular.simulation import Simulation
+
+    # the compiled step imports the loop by name: bind it to the real one before the spy
+    # replaces it (else a cold kernel cache compiles the step against the spy)
+    from granular.kernels import fused_poly  # noqa: F401
 
     calls = []
     parallel = clip.overlap_pair_loop_parallel

@@ -743,9 +743,11 @@ def pair_overlap(voff, verts, foff, normals, offsets, goff, gvmap, gnbr, gflab,
                        dvec[0], dvec[1], dvec[2], pos, nbr, flab, sd, idx, out)
 
 
-#: Columns of the per-pair results of :func:`pair_clip_results`:
-#: ``[V, ∂V/∂t_B (3), ∂V/∂ω_A (3), ∂V/∂ω_B (3)]``.
-PAIR_RESULT_SIZE = 10
+#: Columns of the per-pair results of :func:`pair_clip_results`, each computed by the
+#: expression of the serial loop: ``[V, E_k, |F_k|, k_k, k_k |d_k|², F_k (3), τ_i (3),
+#: τ_j (3), d_k (3)]`` (energy ``¼ Y V²/V_p``, force on ``j``, Gauss-Newton stiffness
+#: ``½ Y |∂V/∂t|²/V_p``, torques on ``i`` and ``j``, branch vector).
+PAIR_RESULT_SIZE = 17
 
 #: Fewest candidate pairs for which the potential calls :func:`overlap_pair_loop_parallel`
 #: (below, waking the thread pool costs more than it saves).
@@ -842,8 +844,8 @@ def _centroid_line_pass(nc, rv, voff, species, pair_i, pair_j, cand, dvec):
 
 
 @jit(inline=True)
-def _clip_range(k0, k1, cap, fmax, voff, foff, offsets, goff, gvmap, gnbr, gflab, sp_radius, species,
-                positions, cell, pair_i, pair_j, pair_shift, rv, rn, rin, res, status):
+def _clip_range(k0, k1, cap, fmax, voff, foff, offsets, goff, gvmap, gnbr, gflab, sp_volume, sp_radius,
+                species, positions, cell, pair_i, pair_j, pair_shift, modulus, rv, rn, rin, res, status):
     """Narrow phase of pairs ``k0 … k1 − 1`` into ``res``/``status`` (own work buffers)."""
     pos = np.empty((cap, 3))
     nbr = np.empty((cap, 3), dtype=np.int64)
@@ -884,20 +886,35 @@ def _clip_range(k0, k1, cap, fmax, voff, foff, offsets, goff, gvmap, gnbr, gflab
         if st != 0:
             status[k] = 2
             continue
-        if not out[0] > 0.0:
+        vol = out[0]
+        if not vol > 0.0:
             continue
         status[k] = 1
-        res[k, 0] = out[0]
-        res[k, 1] = out[1]
-        res[k, 2] = out[2]
-        res[k, 3] = out[3]
+        # the serial loop's expressions, term by term (_serial_narrow_phase)
+        vp = 0.5 * (sp_volume[si] + sp_volume[sj])
+        c = 0.5 * modulus * vol / vp
+        fx = -c * out[1]
+        fy = -c * out[2]
+        fz = -c * out[3]
+        kc = 0.5 * modulus * (out[1] * out[1] + out[2] * out[2] + out[3] * out[3]) / vp
+        res[k, 0] = vol
+        res[k, 1] = 0.25 * modulus * vol * vol / vp
+        res[k, 2] = np.sqrt(fx * fx + fy * fy + fz * fz)
+        res[k, 3] = kc
+        res[k, 4] = kc * (dx * dx + dy * dy + dz * dz)
+        res[k, 5] = fx
+        res[k, 6] = fy
+        res[k, 7] = fz
         for q in range(6):
-            res[k, 4 + q] = out[7 + q]
+            res[k, 8 + q] = -c * out[7 + q]
+        res[k, 14] = dx
+        res[k, 15] = dy
+        res[k, 16] = dz
 
 
 @jit(parallel=True)
-def pair_clip_results(voff, foff, offsets, goff, gvmap, gnbr, gflab, sp_radius, species, positions,
-                      cell, pair_i, pair_j, pair_shift, rv, rn, rin, res, status):
+def pair_clip_results(voff, foff, offsets, goff, gvmap, gnbr, gflab, sp_volume, sp_radius, species,
+                      positions, cell, pair_i, pair_j, pair_shift, modulus, rv, rn, rin, res, status):
     """Narrow phase of every candidate pair, in parallel; per-pair outputs only.
 
     For pair ``k``: bounding-sphere check, centroid-line separating axis,
@@ -910,16 +927,17 @@ def pair_clip_results(voff, foff, offsets, goff, gvmap, gnbr, gflab, sp_radius, 
     ----------
     voff, foff, offsets, goff, gvmap, gnbr, gflab
         Species tables (:func:`pack_species`).
-    sp_radius : (S,) float64
-        Circumradius of each species.
-    species, positions, cell, pair_i, pair_j, pair_shift
+    sp_volume, sp_radius : (S,) float64
+        Volume and circumradius of each species.
+    species, positions, cell, pair_i, pair_j, pair_shift, modulus
         As :func:`overlap_pair_loop`.
     rv, rn : (N, Vmax, 3), (N, Fmax, 3) float64
         Lab-frame vertices and normals (:func:`rotate_species`).
     rin : (S,) float64
         In-radii (:func:`species_inradius`).
-    res : (M, 10) float64
-        Written for pairs with ``status 1``: ``[V, ∂V/∂t_B, ∂V/∂ω_A, ∂V/∂ω_B]``.
+    res : (M, :data:`PAIR_RESULT_SIZE`) float64
+        Written for pairs with ``status 1``: the pair's volume and its terms of every sum
+        (:data:`PAIR_RESULT_SIZE`), each by the serial loop's expression.
     status : (M,) int8
         Written: 0 no overlap, 1 ``V > 0``, 2 the clip overflowed its buffers.
     """
@@ -930,8 +948,8 @@ def pair_clip_results(voff, foff, offsets, goff, gvmap, gnbr, gflab, sp_radius, 
     nchunk = (m + PAIR_CHUNK - 1) // PAIR_CHUNK
     for c in prange(nchunk):
         _clip_range(c * PAIR_CHUNK, min(m, (c + 1) * PAIR_CHUNK), cap, fmax, voff, foff, offsets, goff,
-                    gvmap, gnbr, gflab, sp_radius, species, positions, cell, pair_i, pair_j, pair_shift,
-                    rv, rn, rin, res, status)
+                    gvmap, gnbr, gflab, sp_volume, sp_radius, species, positions, cell, pair_i, pair_j,
+                    pair_shift, modulus, rv, rn, rin, res, status)
 
 
 # not inlined, on purpose: it borrows its arguments, which are valid because the caller holds
@@ -1148,7 +1166,7 @@ def overlap_pair_loop_parallel(voff, verts, foff, normals, offsets, goff, gvmap,
     then accumulated serially in pair order, so the returned numbers are those of
     :func:`overlap_pair_loop`, bit for bit, for any thread count.
 
-    ``res`` (≥ M, 10) float64 and ``status`` (≥ M,) int8 are work buffers (their
+    ``res`` (≥ M, :data:`PAIR_RESULT_SIZE`) float64 and ``status`` (≥ M,) int8 are work buffers (their
     contents are overwritten); a caller that evaluates many times keeps them, so
     that large lists do not map and zero fresh memory at every call (at 700 000
     pairs that cost 30 % more CPU on two threads).
@@ -1165,19 +1183,18 @@ def overlap_pair_loop_parallel(voff, verts, foff, normals, offsets, goff, gvmap,
     # the rotations stay on the calling thread: a prange over grains, one work item per grain,
     # cost 4-5x the serial loop on two threads (0.39 against 0.08 ms for 1600 tetrahedra)
     rotate_species(voff, verts, foff, normals, species, orientations, rv, rn)
-    pair_clip_results(voff, foff, offsets, goff, gvmap, gnbr, gflab, sp_radius, species, positions,
-                      cell, pair_i, pair_j, pair_shift, rv, rn, species_inradius(foff, offsets), res, status)
-    return _accumulate(sp_volume, species, positions, cell, pair_i, pair_j, pair_shift, modulus,
-                       res, status, per_pair)
+    pair_clip_results(voff, foff, offsets, goff, gvmap, gnbr, gflab, sp_volume, sp_radius, species,
+                      positions, cell, pair_i, pair_j, pair_shift, modulus, rv, rn,
+                      species_inradius(foff, offsets), res, status)
+    return _accumulate(n, pair_i, pair_j, res, status, per_pair)
 
 
 @jit(inline=True)
-def _accumulate(sp_volume, species, positions, cell, pair_i, pair_j, pair_shift, modulus, res, status,
-                per_pair):
-    """Energy, forces, torques, virial and stiffness from the per-pair results, in pair order."""
-    n = positions.shape[0]
+def _accumulate(n, pair_i, pair_j, res, status, per_pair):
+    """Energy, forces, torques, virial and stiffness from the per-pair terms of
+    :func:`pair_clip_results`, added serially in pair order as the serial loop adds them, so
+    the bits do not depend on the thread count."""
     m = pair_i.shape[0]
-    # serial, in pair order: the sums do not depend on the thread count
     forces = np.zeros((n, 3))
     torques = np.zeros((n, 3))
     virial = np.zeros((3, 3))
@@ -1199,36 +1216,22 @@ def _accumulate(sp_volume, species, positions, cell, pair_i, pair_j, pair_shift,
             continue
         i = pair_i[k]
         j = pair_j[k]
-        si = species[i]
-        sj = species[j]
-        n0 = pair_shift[k, 0]
-        n1 = pair_shift[k, 1]
-        n2 = pair_shift[k, 2]
-        dx = positions[j, 0] - positions[i, 0] + (cell[0, 0] * n0 + cell[0, 1] * n1 + cell[0, 2] * n2)
-        dy = positions[j, 1] - positions[i, 1] + (cell[1, 0] * n0 + cell[1, 1] * n1 + cell[1, 2] * n2)
-        dz = positions[j, 2] - positions[i, 2] + (cell[2, 0] * n0 + cell[2, 1] * n1 + cell[2, 2] * n2)
-        vol = res[k, 0]
-        vp = 0.5 * (sp_volume[si] + sp_volume[sj])
-        energy += 0.25 * modulus * vol * vol / vp
-        c = 0.5 * modulus * vol / vp
-        # force on B (= j) is −c ∂V/∂t_B; on A (= i) the opposite
-        fx = -c * res[k, 1]
-        fy = -c * res[k, 2]
-        fz = -c * res[k, 3]
-        add_pair(forces, virial, i, j, fx, fy, fz, dx, dy, dz)
-        # torques −c ∂V/∂ω about each centroid (x − c·r and x + (−c)·r are the same IEEE number)
-        add_pair_torques(torques, i, j, -c * res[k, 4], -c * res[k, 5], -c * res[k, 6],
-                         -c * res[k, 7], -c * res[k, 8], -c * res[k, 9])
+        energy += res[k, 1]
+        fx = res[k, 5]
+        fy = res[k, 6]
+        fz = res[k, 7]
+        add_pair(forces, virial, i, j, fx, fy, fz, res[k, 14], res[k, 15], res[k, 16])
+        add_pair_torques(torques, i, j, res[k, 8], res[k, 9], res[k, 10], res[k, 11], res[k, 12],
+                         res[k, 13])
         if per_pair:
-            pair_volume[k] = vol
+            pair_volume[k] = res[k, 0]
             pair_force[k, 0] = fx
             pair_force[k, 1] = fy
             pair_force[k, 2] = fz
         ncont += 1
-        fsum += np.sqrt(fx * fx + fy * fy + fz * fz)
-        # Gauss-Newton normal stiffness ½ Y |∂V/∂t|² / V_p (for the preconditioner only)
-        kc = 0.5 * modulus * (res[k, 1] * res[k, 1] + res[k, 2] * res[k, 2] + res[k, 3] * res[k, 3]) / vp
+        fsum += res[k, 2]
+        kc = res[k, 3]
         stiffness[i] += kc
         stiffness[j] += kc
-        bulk += kc * (dx * dx + dy * dy + dz * dz)
+        bulk += res[k, 4]
     return energy, forces, torques, virial, ncont, fsum, pair_volume, pair_force, nover, stiffness, bulk
