@@ -356,3 +356,39 @@ def test_fcl_translation_lookup_survives_hash_collisions(monkeypatch):
     s, cell, radii = system(rng, 80, 0.5, shape=SKEWED)
     s[3] = s[4]
     assert_same_as_brute(s, cell, radii, 0.2, backends=[fclmod.FCLBroadPhase])
+
+
+@pytest.mark.parametrize("shape", [{"kind": "sphere", "diameter": 1.0}, {"kind": "cube"}])
+def test_run_is_the_same_bytes_for_any_skin(shape, monkeypatch):
+    """The skin only decides when the list is rebuilt and how many far pairs it carries: the
+    pair list is sorted by (i, j, n) and the loops add only the pairs in contact, in list
+    order, so a whole run gives the same bytes with another skin (a speed setting only,
+    docs/performance.md)."""
+    from granular.broadphase import base
+    from granular.simulation import Simulation
+
+    builds = []
+    update = base.VerletList.update
+
+    def spy(self, f, c):
+        n = self.builds
+        out = update(self, f, c)
+        if self.builds != n:
+            builds[-1] += 1
+        return out
+
+    monkeypatch.setattr(base.VerletList, "update", spy)
+    runs = []
+    for skin in (0.05, 0.5):
+        builds.append(0)
+        spec = {"seed": 5, "grains": [{"shape": shape, "count": 48}], "stress": {"pressure": 1e-3},
+                "initial": {"kind": "random", "density": 0.15}, "broad_phase": {"kind": "cell-list", "skin": skin},
+                "convergence": {"force": 1e-7, "stress": 1e-7}}
+        r = Simulation(spec).run()
+        st = r.state
+        runs.append((st.fractional.tobytes(), st.cell.tobytes(),
+                     b"" if st.orientations is None else st.orientations.tobytes(),
+                     r.summary["iterations"], r.summary["evaluations"]))
+        assert r.summary["iterations"] > 50
+    assert builds[0] > 2 * builds[1] > 0        # the small skin rebuilt the list far more often
+    assert runs[0] == runs[1]
