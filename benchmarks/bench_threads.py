@@ -16,6 +16,10 @@ Usage::
 ``random:SHAPE:N`` a random overlapping configuration at φ = 0.62 (``scaling.py``; ``sphere``:
 the bidisperse spheres, whose pair loop is parallel from ``--parallel-spheres-from`` pairs).
 Idle OpenMP threads are made passive (``OMP_WAIT_POLICY=PASSIVE``, as ``granular run`` does).
+
+Each round ends with the host's own ratio, a compute-bound control kernel on 1 and on the
+largest thread count (``host_check.py``): on a virtual machine two vCPUs are not always two
+free cores, and the per-round lines (``# round``) show how the loop's speed-up follows it.
 """
 from __future__ import annotations
 
@@ -48,6 +52,7 @@ def load() -> float:
 
 def main():
     from granular._numba import threads
+    from host_check import parallel_capacity
 
     ap = argparse.ArgumentParser()
     ap.add_argument("--states", nargs="+", default=["jammed:tetrahedron:1600", "random:cube:1600"])
@@ -63,15 +68,16 @@ def main():
         from granular.kernels import pairs
         pairs.PARALLEL_MIN_PAIRS = args.parallel_spheres_from
     rows = []
-    print("| state | N | threads | wall ms | CPU ms | wall µs/grain | speed-up (wall) | load before→after |")
-    print("|---|---|---|---|---|---|---|---|")
+    print("| state | N | threads | wall ms | CPU ms | wall µs/grain | speed-up (wall) | host control | load before→after |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for token in args.states:
         pb = problem(token)
         x = pb.x0.copy()
         grads = {}
         times = {t: [] for t in args.threads}
+        host = []
         l0 = load()
-        for _ in range(args.rounds):
+        for r in range(args.rounds):
             for t in args.threads:
                 with threads(t):
                     pb._last = None
@@ -85,6 +91,10 @@ def main():
                         ws.append((time.perf_counter() - w) / args.inner)
                         cs.append((time.process_time() - c) / args.inner)
                     times[t].append((float(np.median(ws)), float(np.median(cs))))
+            host.append(parallel_capacity(max(args.threads))[2])
+            lo, hi = min(args.threads), max(args.threads)
+            print(f"# round {r + 1} {token}: speed-up {hi} vs {lo} threads "
+                  f"{times[lo][-1][0] / times[hi][-1][0]:.2f}, host control {host[-1]:.2f}", flush=True)
         l1 = load()
         same = len(set(grads.values())) == 1
         base = np.median([w for w, _ in times[args.threads[0]]])
@@ -93,10 +103,10 @@ def main():
             c = float(np.median([b for _, b in times[t]]))
             row = dict(state=token, n=pb.n, threads=t, wall_ms=1e3 * w, cpu_ms=1e3 * c,
                        wall_us_per_grain=1e6 * w / pb.n, speedup=base / w, load=[l0, l1],
-                       identical=same)
+                       identical=same, host_control=float(np.median(host)))
             rows.append(row)
             print(f"| {token} | {pb.n} | {t} | {1e3 * w:.2f} | {1e3 * c:.2f} | {1e6 * w / pb.n:.2f} | "
-                  f"{base / w:.2f} | {l0:.1f}→{l1:.1f} |", flush=True)
+                  f"{base / w:.2f} | {np.median(host):.2f} | {l0:.1f}→{l1:.1f} |", flush=True)
         if not same:
             raise SystemExit(f"{token}: the gradient differs between thread counts")
     print(json.dumps(rows))
