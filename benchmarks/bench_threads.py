@@ -92,7 +92,7 @@ def main():
                         cs.append((time.process_time() - c) / args.inner)
                     times[t].append((float(np.median(ws)), float(np.median(cs))))
             host.append(parallel_capacity(max(args.threads))[2])
-            lo, hi = min(args.threads), max(args.threads)
+            lo, hi = args.threads[0], max(args.threads)     # the table's base, the largest count
             print(f"# round {r + 1} {token}: speed-up {hi} vs {lo} threads "
                   f"{times[lo][-1][0] / times[hi][-1][0]:.2f}, host control {host[-1]:.2f}", flush=True)
         l1 = load()
