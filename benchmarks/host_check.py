@@ -46,8 +46,9 @@ def _compiled():
     return _kernel
 
 
-def parallel_capacity(threads: int = 2, reps: int = 2000) -> tuple[float, float, float]:
-    """``(one-thread ms, n-thread ms, ratio)`` of the control kernel, back to back now.
+def parallel_capacity(threads: int = 2, reps: int = 2000, samples: int = 3) -> tuple[float, float, float]:
+    """``(one-thread ms, n-thread ms, ratio)`` of the control kernel, back to back now: the
+    medians of ``samples`` timings of each, alternating 1, n, 1, n, …
 
     64 work items handed out one at a time; about 13 ms on one thread of the development
     machine at the default ``reps``.  Restores numba's thread count and chunk size."""
@@ -56,19 +57,21 @@ def parallel_capacity(threads: int = 2, reps: int = 2000) -> tuple[float, float,
     f = _compiled()
     y = np.ones((64, 1024))
     prev = numba.get_num_threads(), numba.get_parallel_chunksize()
+    times = {1: [], threads: []}
     try:
         numba.set_parallel_chunksize(1)
-        times = {}
-        for n in (1, threads):
-            numba.set_num_threads(n)
-            f(y, 1)
-            t = time.perf_counter()
-            f(y, reps)
-            times[n] = (time.perf_counter() - t) * 1e3
+        for _ in range(samples):
+            for n in (1, threads):
+                numba.set_num_threads(n)
+                f(y, 1)
+                t = time.perf_counter()
+                f(y, reps)
+                times[n].append((time.perf_counter() - t) * 1e3)
     finally:
         numba.set_num_threads(prev[0])
         numba.set_parallel_chunksize(prev[1])
-    return times[1], times[threads], times[1] / times[threads]
+    one, many = float(np.median(times[1])), float(np.median(times[threads]))
+    return one, many, one / many
 
 
 def main():
