@@ -367,20 +367,16 @@ def test_run_is_the_same_bytes_for_any_skin(shape, monkeypatch):
     from granular.broadphase import base
     from granular.simulation import Simulation
 
-    builds = []
-    update = base.VerletList.update
+    lists = []                                   # each run's Verlet list (its `builds` count)
+    init = base.VerletList.__init__
 
-    def spy(self, f, c):
-        n = self.builds
-        out = update(self, f, c)
-        if self.builds != n:
-            builds[-1] += 1
-        return out
+    def spy(self, *a, **k):
+        init(self, *a, **k)
+        lists.append(self)
 
-    monkeypatch.setattr(base.VerletList, "update", spy)
+    monkeypatch.setattr(base.VerletList, "__init__", spy)
     runs = []
     for skin in (0.05, 0.5):
-        builds.append(0)
         spec = {"seed": 5, "grains": [{"shape": shape, "count": 48}], "stress": {"pressure": 1e-3},
                 "initial": {"kind": "random", "density": 0.15}, "broad_phase": {"kind": "cell-list", "skin": skin},
                 "convergence": {"force": 1e-7, "stress": 1e-7}}
@@ -390,5 +386,6 @@ def test_run_is_the_same_bytes_for_any_skin(shape, monkeypatch):
                      b"" if st.orientations is None else st.orientations.tobytes(),
                      r.summary["iterations"], r.summary["evaluations"]))
         assert r.summary["iterations"] > 50
-    assert builds[0] > 2 * builds[1] > 0        # the small skin rebuilt the list far more often
+    assert len(lists) == 2
+    assert lists[0].builds > 2 * lists[1].builds > 0        # the small skin rebuilt far more often
     assert runs[0] == runs[1]

@@ -7,6 +7,7 @@ import pytest
 
 from conftest import run_cli, write_json
 from granular._numba import THREADS_ENV, link_parallel_kernels, thread_count, threads
+from granular.broadphase.celllist import CellList
 from granular.kernels import clip
 from granular.kernels.rotation import random_quaternions
 from granular.shapes import create
@@ -71,22 +72,9 @@ def test_pair_loop_with_own_images_identical_for_one_and_two_threads():
     ori = random_quaternions(rng, n)
     species = rng.integers(0, 2, n).astype(np.int64)
     rad = np.array([s.circumradius for s in shapes])
-    pi, pj, sh = [], [], []
-    for a in range(n):
-        for b in range(a, n):
-            for nx in (-2, -1, 0, 1, 2):
-                for ny in (-1, 0, 1):
-                    for nz in (-1, 0, 1):
-                        nv = (nx, ny, nz)
-                        if a == b and nv <= (0, 0, 0):
-                            continue                  # each image pair of a grain once
-                        d = pos[b] - pos[a] + cell @ np.array(nv, dtype=float)
-                        if d @ d < (rad[species[a]] + rad[species[b]]) ** 2:
-                            pi.append(a)
-                            pj.append(b)
-                            sh.append(nv)
-    pi, pj = np.array(pi, dtype=np.int64), np.array(pj, dtype=np.int64)
-    sh = np.array(sh, dtype=np.float64)
+    pl = CellList(skin=0.0).pairs(frac, cell, rad[species], 0.0)     # every image, each pair once
+    pi, pj = np.ascontiguousarray(pl.i, dtype=np.int64), np.ascontiguousarray(pl.j, dtype=np.int64)
+    sh = np.ascontiguousarray(pl.shift, dtype=np.float64)
     args = (sp["voff"], sp["verts"], sp["foff"], sp["normals"], sp["offsets"], sp["goff"], sp["gvmap"],
             sp["gnbr"], sp["gflab"], np.array([s.volume for s in shapes]), rad, species, pos, ori, cell,
             pi, pj, sh, 1.0)

@@ -890,7 +890,9 @@ def _clip_range(k0, k1, cap, fmax, voff, foff, offsets, goff, gvmap, gnbr, gflab
         if not vol > 0.0:
             continue
         status[k] = 1
-        # the serial loop's expressions, term by term (_serial_narrow_phase)
+        # the serial loop's expressions, term by term (_serial_narrow_phase); a shared scalar helper
+        # for both gave the same bytes but made the serial loop 7-8 % slower (session 13), so the
+        # two copies stay, held together by the loops' byte-equality tests (tests/test_threads.py)
         vp = 0.5 * (sp_volume[si] + sp_volume[sj])
         c = 0.5 * modulus * vol / vp
         fx = -c * out[1]
